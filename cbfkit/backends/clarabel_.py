@@ -128,9 +128,9 @@ class ClarabelBackend(Backend):
         self, q: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray
     ) -> None:
         """Refill q, the matrix values and b; an infinite bound becomes the empty row 0 <= 1."""
-        np.copyto(self._q, q)
-        np.copyto(self._AxG, G.T)
-        np.copyto(self._bh, h)
+        self._q[...] = q
+        self._AxG[...] = G.T
+        self._bh[...] = h
         # Bounds: an infinite one becomes the empty row 0 <= 1. The pattern of infinities is
         # compared with the last one (it changes rarely); the matrix entries only change with it.
         iu, il = self._iu, self._il
@@ -143,7 +143,7 @@ class ClarabelBackend(Backend):
             self._key = key
             self._any_u = bool(iu.any())
             self._any_l = bool(il.any())
-        np.copyto(self._bU, ub)
+        self._bU[...] = ub
         if self._any_u:
             np.copyto(self._bU, 1.0, where=iu)
         np.negative(lb, out=self._bL)

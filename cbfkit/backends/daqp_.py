@@ -97,9 +97,9 @@ class DaqpBackend(Backend):
     def _solve(
         self, q: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray
     ) -> Attempt:
-        np.copyto(self._bu_box, ub)
-        np.copyto(self._bu_row, h)
-        np.copyto(self._bl_box, lb)
+        self._bu_box[...] = ub
+        self._bu_row[...] = h
+        self._bl_box[...] = lb
         if not self._ready:
             return self._setup_solve(q, G)
         model = self.native
@@ -152,7 +152,7 @@ class DaqpBackend(Backend):
     def _solve_cold(
         self, q: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray
     ) -> Attempt:
-        np.copyto(self._bu_box, ub)
-        np.copyto(self._bu_row, h)
-        np.copyto(self._bl_box, lb)
+        self._bu_box[...] = ub
+        self._bu_row[...] = h
+        self._bl_box[...] = lb
         return self._setup_solve(q, G)

@@ -158,8 +158,8 @@ class OsqpBackend(Backend):
     def _fill(
         self, q: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray
     ) -> None:
-        np.copyto(self._qv, q)
-        np.copyto(self._AxG, G.T)
+        self._qv[...] = q
+        self._AxG[...] = G.T
         np.minimum(h, _OSQP_INFTY, out=self._uh)
         np.minimum(ub, _OSQP_INFTY, out=self._ub)
         np.maximum(lb, -_OSQP_INFTY, out=self._lb)
