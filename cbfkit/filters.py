@@ -568,7 +568,7 @@ class SafetyFilter:
         if not out.feasible:
             self._infeasible(xs, kv, A, cv, out.u)
             return out.u, kv, vals, 3, out.active, out.slack, out.iterations
-        relaxed = self._solver.soft and out.slack.max() > 0.0
+        relaxed = self._solver.soft and out.slack is not None and out.slack.max() > 0.0
         return out.u, kv, vals, 2 if relaxed else 1, out.active, out.slack, out.iterations
 
     def _within_bounds(self, k: list[float]) -> bool:
@@ -662,10 +662,10 @@ class SafetyFilter:
         names = self._constraint_names
         return FilterResult(
             np.array(u, dtype=float) if status == 0 or self._float_path else u,
-            np.array(k, dtype=float),
+            np.asarray(k, dtype=float),  # a list, or an array made for this step
             _STATUS[status],
             tuple(names[i] for i in active),
-            self._no_slack if slack is None else np.array(slack, dtype=float),
+            self._no_slack if slack is None else np.asarray(slack, dtype=float),
             np.array(vals[self._sl_psi]),
             time.perf_counter() - t0,
             iters,

@@ -53,7 +53,7 @@ class Outcome(NamedTuple):
 
     Attributes:
         u: Input, shape (m,): the optimum, or the least-violating input when not feasible.
-        slack: Slack per row [row units], shape (nb,) (zeros without slack).
+        slack: Slack per row [row units], shape (nb,); None for a filter without slack.
         feasible: False when the rows and bounds admit no input.
         active: Indices of the binding constraints: ``i < nb`` is row i, ``nb + j`` the lower
             bound of input j, ``nb + m + j`` its upper bound.
@@ -62,7 +62,7 @@ class Outcome(NamedTuple):
     """
 
     u: np.ndarray
-    slack: np.ndarray
+    slack: np.ndarray | None
     feasible: bool
     active: tuple[int, ...]
     iterations: int
@@ -335,17 +335,20 @@ class BackendSolver(_Solver):
 
     def _original(
         self, k: np.ndarray, z: np.ndarray, s: float, n: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """``(u, slack)`` from the canonical solution (u projected onto the bounds, which
-        backends may exceed by their tolerance; rounding-level slacks reported as 0)."""
+        backends may exceed by their tolerance; rounding-level slacks reported as 0; slack
+        None for a filter without slack columns)."""
         u = z[: self.m] * (s * self.Dinv) if self.whiten else z[: self.m] * s
         u += k
-        if self.has_bounds:
-            np.clip(u, self.lb, self.ub, out=u)
+        if self.has_bounds:  # two ufuncs: np.clip costs about 3 us on arrays this small
+            np.maximum(u, self.lb, out=u)
+            np.minimum(u, self.ub, out=u)
+        if not self.slack_rows.size:
+            return u, None
         slack = np.zeros(self.nb)
-        if self.slack_rows.size:
-            tau = z[self.m :]
-            slack[self.slack_rows] = np.where(tau > SLACK_RTOL, n[self.slack_rows] * s * tau, 0.0)
+        tau = z[self.m :]
+        slack[self.slack_rows] = np.where(tau > SLACK_RTOL, n[self.slack_rows] * s * tau, 0.0)
         return u, slack
 
     def _binding(self, z: np.ndarray, residual: list[float] | None = None) -> tuple[int, ...]:
