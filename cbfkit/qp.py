@@ -187,9 +187,10 @@ class IntervalSolver(_Solver):
                 t = np.divide(c, a)
                 np.negative(t, out=t)  # the threshold -c/a of each half-line
                 pos, neg = a > 0, a < 0
-                np.maximum(lo, np.where(pos, t, -np.inf), out=lo)
-                np.minimum(hi, np.where(neg, t, np.inf), out=hi)
-                if not np.all(pos | neg):  # a = 0: feasible only if c >= 0
+                # where= updates in place without the temporaries of np.where
+                np.maximum(lo, t, out=lo, where=pos)
+                np.minimum(hi, t, out=hi, where=neg)
+                if np.count_nonzero(pos) + np.count_nonzero(neg) < N:  # a = 0: need c >= 0
                     bad = ~(pos | neg) & (c < 0)
                     void = bad if void is None else void | bad
         feasible = lo <= hi

@@ -1289,3 +1289,29 @@ def test_rows_far_on_the_safe_side(solver, A, c, want):
     assert res.status is Status.FILTERED
     # the wedge's apex is ill-conditioned (its rows are 5e-5 from parallel): 1e-5 relative
     np.testing.assert_allclose(res.u, want, rtol=0, atol=1e-5 * max(1.0, np.abs(want).max()))
+
+
+@pytest.mark.parametrize("bounds", [(-np.inf, np.inf), (-1.5, 2.0)], ids=["free", "bounded"])
+def test_interval_batch_matches_per_state_solve(bounds):
+    """The vectorised interval solve against the per-state one, on rows of both signs, rows
+    no input moves (a = 0 with c of either sign) and infeasible intersections."""
+    from cbfkit.qp import IntervalSolver
+
+    rng = np.random.default_rng(31)
+    N, nb = 400, 3
+    A = rng.normal(size=(nb, N))
+    A[rng.random((nb, N)) < 0.15] = 0.0
+    C = rng.normal(size=(nb, N))
+    K = 2.0 * rng.normal(size=N)
+    solver = IntervalSolver(
+        np.eye(1), np.array([bounds[0]]), np.array([bounds[1]]), np.full(nb, np.inf)
+    )
+    U, feasible = solver.solve_batch(K, A, C)
+    assert 0 < np.count_nonzero(~feasible) < N  # both kinds of states occur
+    assert np.any((A == 0.0) & (C < 0.0)) and np.any((A == 0.0) & (C >= 0.0))
+    for i in range(N):
+        u, _, ok, _ = solver.solve_floats(float(K[i]), A[:, i].tolist(), C[:, i].tolist())
+        assert bool(feasible[i]) == ok, i
+        if ok:
+            assert U[i] == pytest.approx(u, rel=1e-14, abs=1e-14), i
+            assert np.all(A[:, i] * U[i] + C[:, i] >= -1e-12)
