@@ -273,6 +273,7 @@ class BackendSolver(_Solver):
         self._finite_lb = np.isfinite(lb)
         self._finite_ub = np.isfinite(ub)
         self._lbD, self._ubD = lb * self.D, ub * self.D
+        self._lb_u, self._ub_u = self._lb[:m], self._ub[:m]  # views: the input part of z
 
     def _canonical(
         self,
@@ -308,9 +309,9 @@ class BackendSolver(_Solver):
         s = -min(dist.tolist())
         if self.has_bounds:
             kD = k * self.D if self.whiten else k
-            np.subtract(self._lbD, kD, out=self._lb[:m])
-            np.subtract(self._ubD, kD, out=self._ub[:m])
-            s = max(s, *(-v for v in self._ub[:m].tolist()), *self._lb[:m].tolist())
+            np.subtract(self._lbD, kD, out=self._lb_u)
+            np.subtract(self._ubD, kD, out=self._ub_u)
+            s = max(s, -min(self._ub_u.tolist()), max(self._lb_u.tolist()))
         if not (s > 0.0 and math.isfinite(s)):
             if not math.isfinite(s):
                 raise SolverError(f"non-finite QP data at this step; rows A={A}, c={c}.")
@@ -328,8 +329,8 @@ class BackendSolver(_Solver):
             self._h_full = self._h.copy()
             np.minimum(self._h, H_CAP, out=self._h)
         if self.has_bounds:
-            self._lb[:m] *= inv_s
-            self._ub[:m] *= inv_s
+            self._lb_u *= inv_s
+            self._ub_u *= inv_s
         if self.slack_rows.size:
             self._q[m:] = self.rho[self.slack_rows] * n[self.slack_rows] * inv_s
         return s, n, void_violated
@@ -364,7 +365,7 @@ class BackendSolver(_Solver):
             residual = (self._G @ z - self._h).tolist()
         act = [i for i, ri in enumerate(residual) if ri >= -tol]
         if self.has_bounds:
-            lo, hi = self._lb[:m].tolist(), self._ub[:m].tolist()
+            lo, hi = self._lb_u.tolist(), self._ub_u.tolist()
             act += [nb + j for j in range(m) if zu[j] <= lo[j] + tol]
             act += [nb + m + j for j in range(m) if zu[j] >= hi[j] - tol]
         return tuple(act)
