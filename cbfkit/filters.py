@@ -504,7 +504,7 @@ class SafetyFilter:
             wv = _float_array(self.disturbance.estimate(t, np.array(xs)), (q,), "Estimated(t, x)")
         else:
             return None
-        if not np.all(np.isfinite(wv)):
+        if not math.isfinite(sum(wv.tolist())):  # NaN or inf anywhere (cheaper than np.all)
             raise DimensionError(f"the disturbance is not finite: w = {wv.tolist()}.")
         return wv
 
@@ -521,10 +521,10 @@ class SafetyFilter:
         c = vals[self._sl_c]
         wv = self._runtime_w(xs, t, w)
         if self._float_path:
-            if wv is not None:
-                le, qq = vals[self._sl_Le], self.system.q
+            if wv is not None:  # on floats: indexing the array would make numpy scalars
+                le, qq, wl = vals[self._sl_Le], self.system.q, wv.tolist()
                 c = tuple(
-                    ci + sum(le[i * qq + j] * wv[j] for j in range(qq)) for i, ci in enumerate(c)
+                    ci + sum(le[i * qq + j] * wl[j] for j in range(qq)) for i, ci in enumerate(c)
                 )
             u, slack, feasible, active = self._solver.solve_floats(k[0], vals[self._sl_A], c)
             if not feasible:

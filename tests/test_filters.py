@@ -684,6 +684,19 @@ def test_known_disturbance_requires_w(bolt_plant, bolt_symbols):
         flt.constraints(x)
     with pytest.raises(cbfkit.DimensionError, match="w must have shape"):
         flt.solve(x, w=[1.0, 2.0])
+    for bad in (np.nan, np.inf, -np.inf):
+        with pytest.raises(
+            cbfkit.DimensionError, match=r"disturbance is not finite: w = \[(nan|-?inf)\]"
+        ):
+            flt.solve(x, w=[bad])
+    estimated = bolt_filter(
+        bolt_plant,
+        bolt_symbols,
+        solver="daqp",
+        disturbance=cbfkit.Estimated(lambda t, x: [np.nan]),
+    )
+    with pytest.raises(cbfkit.DimensionError, match="disturbance is not finite"):
+        estimated.solve(x)
 
 
 def test_disturbance_before_input_is_rejected():
