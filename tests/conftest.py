@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 
 import numpy as np
@@ -47,9 +48,9 @@ def bolt_symbols():
     return x, F_g, F_w, (m1, k1, d1, m2, k2, d2)
 
 
-@pytest.fixture
-def bolt_plant(bolt_symbols) -> cbfkit.ControlAffineSystem:
-    """The paper's design model (eqs. 16-20) with g = -e_4/m2 (DESIGN.md section 4)."""
+def make_bolt_plant(bolt_symbols, values: dict[str, float]) -> cbfkit.ControlAffineSystem:
+    """The paper's design model (eqs. 16-20) with g = -e_4/m2 (DESIGN.md section 4), with the
+    parameter values ``values`` (by name)."""
     (x1, x2, x3, x4), F_g, F_w, (m1, k1, d1, m2, k2, d2) = bolt_symbols
     return cbfkit.ControlAffineSystem(
         states=(x1, x2, x3, x4),
@@ -58,12 +59,49 @@ def bolt_plant(bolt_symbols) -> cbfkit.ControlAffineSystem:
         f=[x3, x4, (-d1 * x3 - k1 * x1 - k2 * (x1 - x2)) / m1, (-d2 * x4 + k2 * (x1 - x2)) / m2],
         g=[[0], [0], [0], [-1 / m2]],
         e=[[0], [0], [1 / m1], [0]],
-        params={
-            m1: BOLT["m1"],
-            k1: BOLT["k1"],
-            d1: BOLT["d1"],
-            m2: BOLT["m2"],
-            k2: BOLT["k2"],
-            d2: BOLT["d2"],
-        },
+        params={s: values[str(s)] for s in (m1, k1, d1, m2, k2, d2)},
     )
+
+
+@pytest.fixture
+def bolt_plant(bolt_symbols) -> cbfkit.ControlAffineSystem:
+    """The Bolt design model with the paper's Table 1 values (:data:`BOLT`)."""
+    return make_bolt_plant(bolt_symbols, BOLT)
+
+
+def qp_enumerate(H, q, G, h, tol=1e-9):
+    """``min 0.5 z'Hz + q'z  s.t.  G z <= h`` (convex) by enumerating active sets: the exact
+    reference of the solver tests.
+
+    Every KKT point of a convex QP is optimal and an optimal multiplier can be chosen on
+    linearly independent rows, so some subset of at most ``nz`` rows gives the optimum. A
+    subset whose KKT system has no exact solution (singular) is skipped.
+
+    Returns:
+        ``(z, multipliers of all rows)``, or None when no point satisfies the rows.
+    """
+    nz, nc = H.shape[0], G.shape[0]
+    best = None
+    for size in range(min(nz, nc) + 1):
+        for S in itertools.combinations(range(nc), size):
+            S = list(S)
+            K = np.block([[H, G[S].T], [G[S], np.zeros((size, size))]])
+            rhs = np.concatenate([-q, h[S]])
+            try:
+                sol = np.linalg.solve(K, rhs)
+            except np.linalg.LinAlgError:
+                continue
+            if not np.allclose(K @ sol, rhs, atol=1e-9, rtol=1e-12):
+                continue
+            z, lam = sol[:nz], sol[nz:]
+            scale = 1.0 + max(float(np.abs(h).max(initial=0.0)), float(np.abs(z).max()))
+            if size and lam.min() < -tol * (1.0 + np.abs(lam).max()):
+                continue
+            if nc and (G @ z - h).max() > tol * scale:
+                continue
+            obj = 0.5 * z @ H @ z + q @ z
+            if best is None or obj < best[0] - 1e-12 * (1.0 + abs(obj)):
+                full = np.zeros(nc)
+                full[S] = lam
+                best = (obj, z, full)
+    return None if best is None else (best[1], best[2])

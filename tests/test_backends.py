@@ -7,12 +7,11 @@ point: exact up to rounding for the small sizes used here.
 
 from __future__ import annotations
 
-import itertools
 import warnings
 
 import numpy as np
 import pytest
-from conftest import require_tested_backend
+from conftest import qp_enumerate, require_tested_backend
 
 from cbfkit.backends import KNOWN, available, least_violating, make
 from cbfkit.backends.base import CLAIMS_INFEASIBLE, SOLVED
@@ -31,27 +30,8 @@ def _stack(G, h, lb, ub):
 
 def exact_qp(H, q, G, h, lb, ub, tol=1e-9):
     """The exact optimum by active-set enumeration, or None when the QP is infeasible."""
-    A, b = _stack(G, h, lb, ub)
-    nz, nrow = H.shape[0], A.shape[0]
-    best = None
-    for k in range(min(nz, nrow) + 1):
-        for S in itertools.combinations(range(nrow), k):
-            AS = A[list(S)]
-            K = np.block([[H, AS.T], [AS, np.zeros((k, k))]])
-            rhs = np.concatenate([-q, b[list(S)]])
-            try:
-                sol = np.linalg.solve(K, rhs)
-            except np.linalg.LinAlgError:
-                continue
-            if not np.allclose(K @ sol, rhs, atol=1e-9, rtol=0):
-                continue
-            z, y = sol[:nz], sol[nz:]
-            scale = max(1.0, np.abs(z).max())
-            if np.all(A @ z <= b + tol * scale) and np.all(y >= -tol * scale):
-                obj = 0.5 * z @ H @ z + q @ z
-                if best is None or obj < best[1] - 1e-12:
-                    best = (z, obj)
-    return None if best is None else best[0]
+    res = qp_enumerate(H, q, *_stack(G, h, lb, ub), tol=tol)
+    return None if res is None else res[0]
 
 
 def exact_least_violation(H, q, G, h, lb, ub, eps=1e-9):

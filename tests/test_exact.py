@@ -13,11 +13,11 @@ docstring of :mod:`cbfkit.exact` (and the seed paper's eq. 15), not from its cod
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
 import pytest
+from conftest import qp_enumerate
 
 from cbfkit import exact
 
@@ -76,36 +76,6 @@ def _random_bounds(rng: np.random.Generator) -> tuple[float, float]:
         -INF if kind in (0, 2) else float(lo),
         INF if kind in (0, 1) else float(hi),
     )
-
-
-def _qp_enumerate(H: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray, tol=1e-10):
-    """``min 0.5 z'Hz + q'z  s.t.  G z <= h`` (convex) by enumerating the active sets.
-
-    Every KKT point of a convex QP is optimal, and an optimal multiplier can be chosen on
-    linearly independent rows, so some subset of at most ``nz`` rows gives the optimum.
-    Returns ``(z, lambda over all rows)`` or None (infeasible).
-    """
-    nz, nc = H.shape[0], G.shape[0]
-    scale = 1.0 + float(np.abs(h).max(initial=0.0))
-    best = None
-    for size in range(min(nz, nc) + 1):
-        for S in itertools.combinations(range(nc), size):
-            GS = G[list(S)]
-            K = np.block([[H, GS.T], [GS, np.zeros((size, size))]])
-            if np.linalg.cond(K) > 1e12:
-                continue
-            sol = np.linalg.solve(K, np.concatenate([-q, h[list(S)]]))
-            z, lam = sol[:nz], sol[nz:]
-            if size and lam.min() < -tol * (1.0 + np.abs(lam).max()):
-                continue
-            if nc and (G @ z - h).max() > tol * scale:
-                continue
-            obj = 0.5 * z @ H @ z + q @ z
-            if best is None or obj < best[0]:
-                full = np.zeros(nc)
-                full[list(S)] = lam
-                best = (obj, z, full)
-    return None if best is None else (best[1], best[2])
 
 
 def _sqrtm_inv(P: np.ndarray) -> np.ndarray:
@@ -353,7 +323,7 @@ def _closed_form_reference(k, a, c, P, rho=INF):
     """The QP in (u, sigma) by enumeration: min (u-k)'P(u-k) + rho sigma."""
     m = k.size
     if rho == INF:
-        res = _qp_enumerate(2.0 * P, -2.0 * P @ k, -a[None, :], np.array([c]))
+        res = qp_enumerate(2.0 * P, -2.0 * P @ k, -a[None, :], np.array([c]))
         return None if res is None else (res[0], 0.0)
     H = np.zeros((m + 1, m + 1))
     H[:m, :m] = 2.0 * P
@@ -361,7 +331,7 @@ def _closed_form_reference(k, a, c, P, rho=INF):
     G = np.zeros((2, m + 1))
     G[0, :m], G[0, m] = -a, -1.0  # a u + c + sigma >= 0
     G[1, m] = -1.0  # sigma >= 0
-    z, _ = _qp_enumerate(H, q, G, np.array([c, 0.0]))
+    z, _ = qp_enumerate(H, q, G, np.array([c, 0.0]))
     return z[:m], float(z[m])
 
 

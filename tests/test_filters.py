@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import qpsolvers
 import sympy as sp
-from conftest import is_tested_backend, require_tested_backend
+from conftest import BOLT, is_tested_backend, make_bolt_plant, qp_enumerate, require_tested_backend
 
 import cbfkit
 from cbfkit import Status
@@ -80,38 +80,6 @@ def solver_cf(request) -> str:
 
 
 # --- exact references ------------------------------------------------------------------------
-
-
-def qp_enumerate(H, q, G, h, tol=1e-9):
-    """``min 0.5 z'Hz + q'z  s.t.  G z <= h`` (convex) by enumerating active sets.
-
-    Every KKT point of a convex QP is optimal and an optimal multiplier can be chosen on
-    linearly independent rows, so some subset of at most ``nz`` rows gives the optimum.
-
-    Returns:
-        ``(z, multipliers of all rows)``, or None when no point satisfies the rows.
-    """
-    nz, nc = H.shape[0], G.shape[0]
-    scale = 1.0 + float(np.abs(h).max(initial=0.0))
-    best = None
-    for size in range(min(nz, nc) + 1):
-        for S in itertools.combinations(range(nc), size):
-            S = list(S)
-            K = np.block([[H, G[S].T], [G[S], np.zeros((size, size))]])
-            if np.linalg.cond(K) > 1e12:
-                continue
-            sol = np.linalg.solve(K, np.concatenate([-q, h[S]]))
-            z, lam = sol[:nz], sol[nz:]
-            if size and lam.min() < -tol * (1.0 + np.abs(lam).max()):
-                continue
-            if nc and (G @ z - h).max() > tol * scale:
-                continue
-            obj = 0.5 * z @ H @ z + q @ z
-            if best is None or obj < best[0] - 1e-12 * (1.0 + abs(obj)):
-                full = np.zeros(nc)
-                full[S] = lam
-                best = (obj, z, full)
-    return None if best is None else (best[1], best[2])
 
 
 def _stack(A, c, lb, ub, extra=0):
@@ -1223,17 +1191,9 @@ def test_constructor_argument_errors():
 
 
 def test_params_override_and_update_change_rows_without_rederiving(bolt_symbols, bolt_plant):
-    (x1, x2, x3, x4), F_g, F_w, (m1, k1, d1, m2, k2, d2) = bolt_symbols
+    *_, (_, _, _, m2, k2, _) = bolt_symbols
     new = {m2: 4e3, k2: 400e3}
-    rebuilt_plant = cbfkit.ControlAffineSystem(
-        states=(x1, x2, x3, x4),
-        inputs=[F_g],
-        disturbances=[F_w],
-        f=[x3, x4, (-d1 * x3 - k1 * x1 - k2 * (x1 - x2)) / m1, (-d2 * x4 + k2 * (x1 - x2)) / m2],
-        g=[[0], [0], [0], [-1 / m2]],
-        e=[[0], [0], [1 / m1], [0]],
-        params={m1: 221e3, k1: 1225e3, d1: 5e3, m2: 4e3, k2: 400e3, d2: 0.5e3},
-    )
+    rebuilt_plant = make_bolt_plant(bolt_symbols, {**BOLT, "m2": 4e3, "k2": 400e3})
     reference = bolt_filter(rebuilt_plant, bolt_symbols, solver="interval")
     overridden = bolt_filter(bolt_plant, bolt_symbols, solver="interval", params=new)
     by_name = bolt_filter(
