@@ -97,9 +97,7 @@ class DaqpBackend(Backend):
     def _solve(
         self, q: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray
     ) -> Attempt:
-        self._bu_box[...] = ub
-        self._bu_row[...] = h
-        self._bl_box[...] = lb
+        self._fill(h, lb, ub)
         if not self._ready:
             return self._setup_solve(q, G)
         model = self.native
@@ -152,7 +150,11 @@ class DaqpBackend(Backend):
     def _solve_cold(
         self, q: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray
     ) -> Attempt:
+        self._fill(h, lb, ub)
+        return self._setup_solve(q, G)
+
+    def _fill(self, h: FloatArray, lb: FloatArray, ub: FloatArray) -> None:
+        """Refill the stacked bounds ``[ub; h]`` and ``[lb; -inf]`` in place."""
         self._bu_box[...] = ub
         self._bu_row[...] = h
         self._bl_box[...] = lb
-        return self._setup_solve(q, G)
