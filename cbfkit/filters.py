@@ -193,8 +193,6 @@ class SafetyFilter:
         self._lb_list, self._ub_list = self.u_min.tolist(), self.u_max.tolist()
         self._no_slack = np.zeros(self.nb)
         self._no_slack.flags.writeable = False  # shared by every result without slack
-        self._lb0 = float(self.u_min[0])
-        self._ub0 = float(self.u_max[0])
 
     # --- construction ----------------------------------------------------------------------
 

@@ -270,8 +270,6 @@ class BackendSolver(_Solver):
         self._q = np.zeros(nz)
         self._lb = np.concatenate([np.full(m, -np.inf), np.zeros(ns)])
         self._ub = np.full(nz, np.inf)
-        self._finite_lb = np.isfinite(lb)
-        self._finite_ub = np.isfinite(ub)
         self._lbD, self._ubD = lb * self.D, ub * self.D
         self._lb_u, self._ub_u = self._lb[:m], self._ub[:m]  # views: the input part of z
 

@@ -97,10 +97,8 @@ class OsqpBackend(Backend):
         } | _EXTRA_OPTIONS
         check_option_names(self.name, self.options, valid)
         self.native = prob
-        self._osqp = osqp
         nz, nc = self.nz, self.nc
         d = 1 if self.options.get("polishing") else 0
-        self._d = d
         n = nz + d
         m = nc + nz + d
         # P: dense upper triangle of H (explicit zeros kept) plus the dummy's 1.
