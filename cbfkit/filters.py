@@ -22,7 +22,7 @@ import enum
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import sympy as sp
@@ -490,7 +490,12 @@ class SafetyFilter:
         return k
 
     def _runtime_w(self, xs: list[float], t: float, w: Any) -> np.ndarray | None:
-        q = self.system.q
+        """This step's ``w`` when the model needs one at run time (known, callable estimate)."""
+        if not self._w_runtime:
+            if w is not None:
+                raise self._unused_w(w)
+            return None
+        q = self._qe
         if self.disturbance == "known":
             if w is None:
                 raise DimensionError(
@@ -498,13 +503,21 @@ class SafetyFilter:
                     f"(flt.solve(x, w=...), {q} number(s)); cbfkit.simulate does it for you."
                 )
             wv = _float_array(w, (q,), "w")
-        elif self._w_runtime and isinstance(self.disturbance, Estimated):  # callable (t, x) -> w
-            wv = _float_array(self.disturbance.estimate(t, np.array(xs)), (q,), "Estimated(t, x)")
-        else:
-            return None
+        else:  # Estimated with a callable (t, x) -> w
+            if w is not None:
+                raise self._unused_w(w)
+            model = cast(Estimated, self.disturbance)
+            wv = _float_array(model.estimate(t, np.array(xs)), (q,), "Estimated(t, x)")
         if not math.isfinite(sum(wv.tolist())):  # NaN or inf anywhere (cheaper than np.all)
             raise DimensionError(f"the disturbance is not finite: w = {wv.tolist()}.")
         return wv
+
+    def _unused_w(self, w: Any) -> DimensionError:
+        return DimensionError(
+            f"w = {w!r} was passed, but this filter's disturbance model is "
+            f"{self.disturbance!r}, which does not use a measured w (it would be ignored). Fix: "
+            "build the filter with disturbance='known' to use w, or do not pass w."
+        )
 
     def _step(
         self, xs: list[float], t: float, u_nominal: Any, w: Any
@@ -642,7 +655,8 @@ class SafetyFilter:
         Args:
             x: State, shape (n,) [SI units].
             u_nominal: Overrides k(x) for this call, shape (m,).
-            w: The disturbance for this call (required with ``disturbance="known"``), shape (q,).
+            w: The disturbance for this call, shape (q,): required with ``disturbance="known"``,
+                refused (DimensionError) by the other models, which would ignore it.
             t: Time [s], passed to callable nominal laws and estimates.
 
         Returns:
@@ -743,6 +757,8 @@ class SafetyFilter:
         )
         if not vectorised:
             return self._batch_loop(X, u_nominal, w, t, return_status)
+        if w is not None:  # no runtime w on this path
+            raise self._unused_w(w)
         if not np.all(np.isfinite(X)):
             i = int(np.flatnonzero(~np.all(np.isfinite(X), axis=1))[0])
             raise self._nonfinite(X[i].tolist(), f" (batch index {i})")

@@ -667,6 +667,26 @@ def test_known_disturbance_requires_w(bolt_plant, bolt_symbols):
         estimated.solve(x)
 
 
+def test_w_for_a_filter_that_does_not_use_it_is_an_error(bolt_plant, bolt_symbols):
+    """A measured w passed to a filter whose model ignores it is refused, not dropped."""
+    x = np.array([0.0, -0.1, 0.0, 0.0])
+    for model in (None, quasi_static(bolt_symbols), cbfkit.Bounded(1e5)):
+        flt = bolt_filter(bolt_plant, bolt_symbols, solver="interval", disturbance=model)
+        for call in (flt.solve, flt, flt.constraints):
+            with pytest.raises(
+                cbfkit.DimensionError, match=r"w = \[1\.0\] was passed.*disturbance='known'"
+            ):
+                call(x, w=[1.0])
+        with pytest.raises(cbfkit.DimensionError, match="was passed"):
+            flt.solve_batch(np.array([x, x]), w=[1.0])
+        assert flt.solve(x).status.ok  # without w: fine
+    estimated = bolt_filter(
+        bolt_plant, bolt_symbols, solver="daqp", disturbance=cbfkit.Estimated(lambda t, x: [0.0])
+    )
+    with pytest.raises(cbfkit.DimensionError, match="was passed"):
+        estimated.solve(x, w=[1.0])
+
+
 def test_disturbance_before_input_is_rejected():
     x1, x2, u, w = sp.symbols("x1 x2 u w", real=True)
     system = cbfkit.ControlAffineSystem(
