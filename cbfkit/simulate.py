@@ -476,7 +476,7 @@ def simulate(
 
 
 def _controller(controller: Any, known: bool) -> Callable[..., tuple[Any, ...]]:
-    """``ctrl(x, t, w) -> (u, u_nominal, psi, status code)`` on lists of floats."""
+    """``ctrl(x, t, w) -> (u, u_nominal, psi, status code, slack)`` on lists of floats."""
     if isinstance(controller, SafetyFilter):
         return controller._simulation_step(known)
 
