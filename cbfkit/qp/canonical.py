@@ -24,10 +24,9 @@ is built once per filter. Only ``q, G, h, lb, ub`` change per step.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from . import kernels
 from .problem import Layout
 
 __all__ = ["H_CAP", "Canonical"]
@@ -38,12 +37,18 @@ H_CAP = 1e4  #: canonical right-hand sides above this are capped
 class Canonical:
     """Preallocated canonical data of one filter's QP, refilled at every step.
 
+    The arithmetic is :func:`cbfkit.qp.kernels.fill`; the attributes are views into its
+    workspace, valid until the next :meth:`fill`.
+
     Attributes:
         H: The canonical Hessian, shape (nz, nz) with ``nz = m + na``.
         q, G, h, lb, ub: This step's canonical data (refilled by :meth:`fill`).
         s: This step's scale; ``n`` the row norms; ``kb`` the projected nominal.
         void: Rows no variable can move (``A_i = 0`` and no column), this step.
         void_bad: The void rows that are violated (the step is then infeasible).
+        any_void_bad: Whether any row of ``void_bad`` is set.
+        capped: Whether a row's right-hand side was capped at :data:`H_CAP` (``h_full`` keeps
+            the uncapped values).
     """
 
     def __init__(self, layout: Layout) -> None:
@@ -58,87 +63,63 @@ class Canonical:
         self.H[:m, :m] = 2.0 * (self.Dinv[:, None] * L.P * self.Dinv[None, :])
         self.weighted = L.weight > 0.0
         self.H[m:, m:] = np.diag(np.where(self.weighted, 2.0, 0.0))
-        self.G = np.zeros((nr, nz))
-        self.h = np.zeros(nr)
-        self.q = np.zeros(nz)
-        self.lb = np.full(nz, -np.inf)
-        self.ub = np.full(nz, np.inf)
-        self._Gu = self.G[:, :m]
-        self._lb_u, self._ub_u = self.lb[:m], self.ub[:m]
-        self.cs = np.ones(na)
+        self._dims = np.array([m, nr, na], dtype=np.int64)
         # the row that sets each linear column's scale (its first row)
-        self._first = np.array([c.rows[0] if c.rows else 0 for c in L.columns], dtype=np.intp)
-        self._first_coef = np.array(
-            [abs(c.coef[0]) if c.rows else 1.0 for c in L.columns], dtype=float
+        first = [c.rows[0] if c.rows else 0 for c in L.columns]
+        first_coef = [abs(c.coef[0]) if c.rows else 1.0 for c in L.columns]
+        self._cf = kernels.pack(
+            kernels.CANON_CONST,
+            m,
+            nr,
+            na,
+            {
+                "lb": L.lb,
+                "ub": L.ub,
+                "D": self.D,
+                "Dinv": self.Dinv,
+                "P": L.P,
+                "E": L.E,
+                "weighted": self.weighted,
+                "sqrtW": np.sqrt(np.where(self.weighted, L.weight, 1.0)),
+                "first": first,
+                "first_coef": first_coef,
+                "cost": L.cost,
+                "lower": L.lower,
+                "row_has_aux": L.row_has_aux,
+                "flags": [L.has_bounds, self.whiten],
+            },
         )
-        self._sqrtW = np.sqrt(np.where(self.weighted, L.weight, 1.0))
-        self.s = 1.0
-        self.n = np.ones(nr)
-        self.kb = np.zeros(m)
-        self.void = np.zeros(nr, dtype=bool)
-        self.void_bad = np.zeros(nr, dtype=bool)  #: void rows that are violated
-        self.h_full = self.h.copy()
+        size = sum(f(m, nr, na) for f in kernels.CANON_WORK.values())
+        self._work = np.zeros(size)
+        w = kernels.views(self._work, kernels.CANON_WORK, m, nr, na)
+        self.q, self.h, self.kb, self.n, self.cs = w["q"], w["h"], w["kb"], w["n"], w["cs"]
+        self.G = w["G"].reshape(nr, nz)
+        self.lb, self.ub, self.h_full = w["lb"], w["ub"], w["h_full"]
+        self._void, self._void_bad, self._scalars = w["void"], w["void_bad"], w["scalars"]
+        self.lb[...] = -np.inf
+        self.ub[...] = np.inf
+        self.n[...] = 1.0
+        self._scalars[0] = 1.0
+        self.any_void_bad = False
         self.capped = False
 
+    @property
+    def s(self) -> float:
+        return float(self._scalars[0])
+
+    @property
+    def void(self) -> np.ndarray:
+        return self._void != 0.0
+
+    @property
+    def void_bad(self) -> np.ndarray:
+        return self._void_bad != 0.0
+
     def fill(self, k: np.ndarray, A: np.ndarray, c: np.ndarray) -> None:
-        """Fill the canonical data for the step ``(k, A, c)`` (all finite)."""
-        L = self.layout
-        m = self.m
-        kb = np.minimum(np.maximum(k, L.lb), L.ub) if L.has_bounds else k
-        self.kb = kb
-        AD = A * self.Dinv if self.whiten else A
-        n = np.sqrt(np.einsum("ij,ij->i", AD, AD)) if m > 1 else np.abs(AD[:, 0])
-        dist = A @ kb + c
-        void = n == 0.0
-        if void.any():
-            # a row no input moves: with a column it is still a row (unit scale), else void
-            n = np.where(void, 1.0, n)
-            void &= ~L.row_has_aux
-            dist = np.where(void, np.minimum(dist, 0.0), dist)
-        self.void = void
-        self.void_bad = void & (dist < 0.0)
-        dist /= n
-        s = -min(min(dist.tolist()), 0.0)
-        if L.has_bounds and not s > 0.0:
-            dk = (k - kb) * self.D if self.whiten else k - kb
-            pull = float(np.abs(dk).max())
-            width = (L.ub - L.lb) * self.D
-            finite = width[np.isfinite(width)]
-            s = min(pull, float(finite.max())) if finite.size else pull
-        if not (s > 0.0 and math.isfinite(s)):
-            s = 1.0
-        self.s, self.n = s, n
-        inv_s = 1.0 / s
-        Gu = self._Gu
-        np.divide(AD, n[:, None], out=Gu)
-        np.negative(Gu, out=Gu)
-        if void.any():
-            Gu[void] = 0.0
-            dist[void] = 0.0
-        np.multiply(dist, inv_s, out=self.h)
-        if L.has_bounds:
-            np.subtract(L.lb, kb, out=self._lb_u)
-            np.subtract(L.ub, kb, out=self._ub_u)
-            if self.whiten:
-                self._lb_u *= self.D
-                self._ub_u *= self.D
-            self._lb_u *= inv_s
-            self._ub_u *= inv_s
-        # the nominal's pull: q_u = (2/s) D^-1 P (kb - k)
-        if L.has_bounds:
-            qu = (2.0 * inv_s) * (self.Dinv * (L.P @ (kb - k)))
-            self.q[:m] = qu
-        if self.na:
-            cs = np.where(self.weighted, 1.0 / self._sqrtW, n[self._first] / self._first_coef)
-            self.cs = cs
-            # coefficient of tau_j in row i: -(E_ij cs_j / n_i)
-            self.G[:, m:] = -(L.E * cs[None, :]) / n[:, None]
-            self.q[m:] = L.cost * cs * inv_s
-            self.lb[m:] = L.lower / (s * cs)
-        self.capped = max(self.h.tolist(), default=0.0) > H_CAP
-        if self.capped:
-            self.h_full[...] = self.h
-            np.minimum(self.h, H_CAP, out=self.h)
+        """Fill the canonical data for the step ``(k, A, c)`` (all finite, float64)."""
+        flags = kernels.fill(k, A, c, self._cf, self._dims, H_CAP, self._work)
+        self.any_void_bad = bool(flags & 1)
+        self.capped = bool(flags & 2)
 
     def uncap(self) -> None:
         """Restore the capped rows (when a capped row binds at the answer)."""
@@ -146,14 +127,10 @@ class Canonical:
             self.h[...] = self.h_full
             self.capped = False
 
-    def original(self, z: np.ndarray) -> np.ndarray:
+    def original(self, z: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``v = (u, a)`` in the rows' units from a canonical ``z``, shape (m + na,)."""
-        m = self.m
-        v = np.empty(self.nz)
-        zu = z[:m] * (self.s * self.Dinv) if self.whiten else z[:m] * self.s
-        v[:m] = zu + self.kb
-        if self.na:
-            v[m:] = z[m:] * (self.s * self.cs)
+        v = np.empty(self.nz) if out is None else out
+        kernels.original(z, self.kb, self.cs, self.Dinv, self.s, self.whiten, v)
         return v
 
     def relax(self, viol: np.ndarray) -> None:

@@ -103,7 +103,7 @@ class QPSolver:
         t0 = time.perf_counter()
         log: list[str] = []
         iters = 0
-        if not cn.void_bad.any():
+        if not cn.any_void_bad:
             z, _y, outcome, raw, iters, _dt = self.backend.attempt(cn.q, cn.G, cn.h, cn.lb, cn.ub)
             if self._over(t0):
                 return self._failed(k, None, t0, iters, self._budget_reason(t0))
@@ -163,16 +163,16 @@ class QPSolver:
         r = M @ cert.v + c
         sc = row_scale(M, c, cert.v)
         worst = float(np.max(-r / np.maximum(sc, 1e-300), initial=-np.inf))
-        if worst <= LV_RTOL and not cn.void_bad.any():
+        if worst <= LV_RTOL and not cn.any_void_bad:
             # within the phase-1 solver's accuracy of feasible: is there a verified optimum?
             cert2 = self.kkt.certify(k, A, c, cert.v)
             if cert2 is not None:
                 return self._result(cert2, A, c, Status.FILTERED, iters, t0)
-        if worst > FEAS_RTOL or cn.void_bad.any():
+        if worst > FEAS_RTOL or cn.any_void_bad:
             # an inexact phase 1 can stop short of the least violation: a claim of infeasibility
             # stands only if the exact active-set iteration from the projected nominal finds no
             # verified optimum either (cheap, and only on steps about to be called infeasible)
-            if not cn.void_bad.any():
+            if not cn.any_void_bad:
                 alt = self.kkt.certify(k, A, c, self._start())
                 if alt is not None:
                     return self._result(alt, A, c, Status.FILTERED, iters, t0)
@@ -312,22 +312,21 @@ class QPSolver:
         t0: float,
         reason: str = "",
     ) -> QPResult:
-        m, nr = self.m, self.nr
+        m = self.m
         L = self.layout
         v = cert.v
         aux = v[m:].copy()
         if status is Status.FILTERED and L.slack_cols.size and np.any(aux[L.slack_cols] > 0.0):
             status = Status.RELAXED
-        active = set(cert.rows)
-        active |= {nr + j for j in cert.lower if j < m}
-        active |= {nr + m + j for j in cert.upper if j < m}
-        if L.slack_cols.size:
-            active |= {int(L.slack_rows[i]) for i, j in enumerate(L.slack_cols) if aux[j] > 0.0}
+        active = cert.active
+        if L.slack_cols.size:  # a relaxed row counts as active
+            used = {int(L.slack_rows[i]) for i, j in enumerate(L.slack_cols) if aux[j] > 0.0}
+            active = tuple(sorted(used.union(active)))
         return QPResult(
             v[:m].copy(),
             status,
             aux,
-            tuple(sorted(active)),
+            active,
             iters + cert.iterations,
             time.perf_counter() - t0,
             reason,

@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
+
 __all__ = ["ACTIVE_RTOL", "DUAL_RTOL", "FEAS_RTOL", "KKT", "Certified", "row_scale"]
 
 #: A row holds when its residual is >= -FEAS_RTOL times the size of its own terms.
@@ -46,20 +48,18 @@ def row_scale(M: np.ndarray, c: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 @dataclass(slots=True, eq=False)
 class Certified:
-    """A verified optimum: ``v`` (inputs then auxiliary columns), its active rows and bounds.
+    """A verified optimum: ``v`` (inputs then auxiliary columns) and its active constraints.
 
     Attributes:
         v: The optimum, shape (nv,).
-        rows: Indices of the active rows.
-        lower: Indices of the variables at their lower bound.
-        upper: Indices of the variables at their upper bound.
+        active: The active constraints, sorted, in the encoding of
+            :attr:`cbfkit.qp.result.QPResult.active`: ``i < nr`` row i, ``nr + j`` input j at
+            its lower bound, ``nr + m + j`` at its upper bound.
         iterations: Active-set changes the polish needed (0: the backend's set was right).
     """
 
     v: np.ndarray
-    rows: tuple[int, ...]
-    lower: tuple[int, ...]
-    upper: tuple[int, ...]
+    active: tuple[int, ...]
     iterations: int
 
 
@@ -102,8 +102,6 @@ class KKT:
         self.M = np.zeros((self.nr, nv))
         self.M[:, m:] = E
         self.maxit = 2 * (self.nr + nv) + 4
-        self.kb = np.zeros(nv)  # the nominal (and zero columns): the centre of each solve
-        self._inv: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
         # a zero-weight column (an l1 slack) is determined only through its rows: when none of
         # them is active it sits at its lower bound (or the KKT system would be singular)
         self._linear = [
@@ -111,6 +109,23 @@ class KKT:
             for j in range(na)
             if weight[j] == 0.0 and np.isfinite(lower[j])
         ]
+        self._dims = np.array([m, self.nr, na], dtype=np.int64)
+        self._kc = kernels.pack(
+            kernels.KKT_CONST,
+            m,
+            self.nr,
+            na,
+            {
+                "Q": self.Q,
+                "S": self.S,
+                "cost": cost,
+                "lo": self.lo,
+                "hi": self.hi,
+                "E": E,
+                "tols": [ACTIVE_RTOL, FEAS_RTOL, DUAL_RTOL],
+            },
+        )
+        self._act = np.zeros(self.nr + m, dtype=np.int64)
 
     def certify(
         self, k: np.ndarray, A: np.ndarray, c: np.ndarray, v0: np.ndarray
@@ -128,12 +143,17 @@ class KKT:
             KKT systems were singular): the caller must not use ``v0`` then.
         """
         m = self.m
+        # the common step, compiled: one exact solve on the candidate's active set and the
+        # KKT check; anything not clean goes on to the general iteration below
+        v = np.empty(self.nv)
+        count = kernels.certify_fast(k, A, c, v0, self._kc, self._dims, v, self._act)
+        if count >= 0:
+            return Certified(v, tuple(self._act[:count].tolist()), 0)
+        if count == kernels.NONFINITE:
+            return None
         M, f, lo, hi = self.M, self.f, self.lo, self.hi
         M[:, :m] = A
         f[:m] = -self.P2 @ k
-        self.kb = np.concatenate([k, np.zeros(self.na)])
-        if not np.all(np.isfinite(v0)):
-            return None
         v = np.minimum(np.maximum(v0, lo), hi)
         r = M @ v + c
         sc = row_scale(M, c, v)
@@ -143,9 +163,6 @@ class KKT:
         Bl = [int(j) for j in np.flatnonzero(v - lo <= vs)]
         Bu = [int(j) for j in np.flatnonzero(hi - v <= vs) if j not in Bl]
         v_in = v.copy()
-        fast = self._fast(v, c, W, Bl, Bu)
-        if fast is not None:
-            return fast
         feasible = False  # whether v is a feasible iterate (then steps keep it feasible)
         for it in range(self.maxit):
             for j, rows in self._linear:
@@ -259,7 +276,7 @@ class KKT:
                 for j, i in enumerate(W)
             ):
                 return self._candidate(v_in, c)  # complementarity fails: the solve was not exact
-            return Certified(v, tuple(sorted(act)), tuple(sorted(Bl)), tuple(sorted(Bu)), it)
+            return Certified(v, self._encode(act, Bl, Bu), it)
         return self._candidate(v_in, c)
 
     def _dual_tol(self, v: np.ndarray) -> float:
@@ -271,69 +288,13 @@ class KKT:
         )
         return DUAL_RTOL * max(gs, 1e-300)
 
-    def _fast(
-        self, v0: np.ndarray, c: np.ndarray, W: list[int], Bl: list[int], Bu: list[int]
-    ) -> Certified | None:
-        """The common step: one exact solve on the candidate's active set, by the Schur
-        complement with the reduced Hessian's inverse (cached per set of fixed variables), and
-        the KKT check. None when anything is not clean (the general iteration then decides)."""
-        M, f, lo, hi = self.M, self.f, self.lo, self.hi
-        fixed = tuple(sorted(Bl + Bu))
-        inv = self._inv.get(fixed)
-        if inv is None:
-            F = np.setdiff1d(np.arange(self.nv), np.array(fixed, dtype=np.intp))
-            SF = self.S[F]
-            QF = SF[:, None] * self.Q[np.ix_(F, F)] * SF[None, :]  # whitened: unit diagonal
-            try:
-                Qi = np.linalg.inv(QF) if F.size else np.zeros((0, 0))
-            except np.linalg.LinAlgError:
-                return None
-            if not np.all(np.isfinite(Qi)):
-                return None
-            inv = self._inv[fixed] = (F, Qi)
-        F, Qi = inv
-        v = v0.copy()
-        if Bl:
-            v[Bl] = lo[Bl]
-        if Bu:
-            v[Bu] = hi[Bu]
-        SF = self.S[F]
-        g0 = (self.Q @ v + f)[F] * SF
-        lam = np.zeros(0)
-        if W:
-            MW = M[W][:, F] * SF
-            r_W = M[W] @ v + c[W]
-            MQ = MW @ Qi
-            try:
-                lam = np.linalg.solve(MQ @ MW.T, MQ @ g0 - r_W)
-            except np.linalg.LinAlgError:
-                return None
-            d = Qi @ (MW.T @ lam - g0)
-        else:
-            d = -(Qi @ g0)
-        v[F] += SF * d
-        r = M @ v + c
-        sc = row_scale(M, c, v)
-        if (
-            not np.all(np.isfinite(v))
-            or float(np.min(r / np.maximum(sc, 1e-300), initial=0.0)) < -FEAS_RTOL
-        ):
-            return None
-        if np.any(v[F] < lo[F]) or np.any(v[F] > hi[F]):
-            return None
-        g = self.Q @ v + f
-        tol = self._dual_tol(v)
-        S = self.S  # the checks in whitened coordinates: every input direction counts alike
-        if W:
-            if float((lam * np.abs(M[W] * S).max(axis=1)).min()) < -tol:
-                return None
-            g = g - M[W].T @ lam
-        gS = g * S
-        if (Bl and float(gS[Bl].min()) < -tol) or (Bu and float((-gS[Bu]).min()) < -tol):
-            return None
-        if W and float(np.max(r[W] - 1e-9 * sc[W])) > 0.0:
-            return None  # an imposed row left its boundary: the solve was not exact
-        return Certified(v, tuple(sorted(W)), tuple(sorted(Bl)), tuple(sorted(Bu)), 0)
+    def _encode(self, rows: list[int], lower: list[int], upper: list[int]) -> tuple[int, ...]:
+        """Active rows and bounds in :class:`Certified`'s encoding (inputs' bounds only)."""
+        m, nr = self.m, self.nr
+        out = sorted(rows)
+        out += sorted(nr + j for j in lower if j < m)
+        out += sorted(nr + m + j for j in upper if j < m)
+        return tuple(out)
 
     def _candidate(self, v: np.ndarray, c: np.ndarray) -> Certified | None:
         """``v`` itself when it is a KKT point (feasible, non-negative multipliers), else None."""
@@ -344,12 +305,10 @@ class KKT:
             return None
         if not self._nnls_ok(v, r, sc, self.Q @ v + f, self._dual_tol(v)):
             return None
-        act = np.flatnonzero(r <= 1e-9 * sc)
+        act = np.flatnonzero(r <= 1e-9 * sc).tolist()
         return Certified(
             v,
-            tuple(int(i) for i in act),
-            tuple(int(j) for j in np.flatnonzero(v <= lo)),
-            tuple(int(j) for j in np.flatnonzero(v >= hi)),
+            self._encode(act, np.flatnonzero(v <= lo).tolist(), np.flatnonzero(v >= hi).tolist()),
             0,
         )
 

@@ -53,6 +53,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfkit.errors import CBFKitWarning, DimensionError, SolverError
+from cbfkit.qp.kernels import all_finite
 
 FloatArray = NDArray[np.float64]
 
@@ -311,8 +312,9 @@ class Backend:
             ) from exc
         if outcome == SOLVED:
             try:
-                z = np.asarray(z, dtype=np.float64)
-                ok = z.shape == self._s1 and bool(np.all(np.isfinite(z)))
+                if type(z) is not np.ndarray or z.dtype != np.float64:
+                    z = np.asarray(z, dtype=np.float64)
+                ok = z.shape == self._s1 and all_finite(z)
             except (TypeError, ValueError):
                 ok = False
             if not ok:

@@ -1,0 +1,568 @@
+"""The compiled per-step arithmetic of the QP pipeline: canonical fill and fast certificate.
+
+A filter's QP is small (a few inputs, tens of rows), so the same arithmetic written as numpy
+calls is dominated by the cost of each call on arrays of a few entries: tens of calls per
+step, several times the native solve. Written as loops and compiled with numba (cached on
+disk, so a process pays the compilation once per installation), the step's
+
+- :func:`fill`: the canonical QP of one step (the transformation is documented in
+  :mod:`cbfkit.qp.canonical`),
+- :func:`original`: a canonical answer back in the rows' units, and
+- :func:`certify_fast`: the exact polish of a candidate on its active set and the KKT check
+  (the certificate is documented in :mod:`cbfkit.qp.verify`),
+
+cost less than the native solve. The rare steps whose candidate is not clean (degenerate
+active sets, a wrong set to repair, infeasibility) go on to the general iteration in numpy.
+
+Data are passed packed, because numba's dispatch costs per argument: each filter's fixed data
+are one float vector laid out by :func:`pack`, the step's outputs one float workspace whose
+named views (:func:`views`) the Python side reads. The order of the fields is the one of
+:data:`CANON_CONST`, :data:`CANON_WORK` and :data:`KKT_CONST`, unpacked in the same order at
+the top of each kernel.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+
+import numba
+import numpy as np
+
+__all__ = [
+    "CANON_CONST",
+    "CANON_WORK",
+    "KKT_CONST",
+    "NONFINITE",
+    "NOT_CLEAN",
+    "all_finite",
+    "certify_fast",
+    "fill",
+    "original",
+    "pack",
+    "views",
+]
+
+Sizes = Callable[[int, int, int], int]
+
+#: Fixed data of the canonical fill, in order: name -> size from (m, nr, na).
+CANON_CONST: dict[str, Sizes] = {
+    "lb": lambda m, nr, na: m,
+    "ub": lambda m, nr, na: m,
+    "D": lambda m, nr, na: m,
+    "Dinv": lambda m, nr, na: m,
+    "P": lambda m, nr, na: m * m,
+    "E": lambda m, nr, na: nr * na,
+    "weighted": lambda m, nr, na: na,  # 1.0 for a weighted column, 0.0 for a linear one
+    "sqrtW": lambda m, nr, na: na,
+    "first": lambda m, nr, na: na,  # the row that sets a linear column's scale
+    "first_coef": lambda m, nr, na: na,
+    "cost": lambda m, nr, na: na,
+    "lower": lambda m, nr, na: na,
+    "row_has_aux": lambda m, nr, na: nr,  # 1.0 where a column enters the row
+    "flags": lambda m, nr, na: 2,  # has_bounds, whiten
+}
+
+#: Outputs of the canonical fill, in order (``G`` is (nr, m + na), row-major).
+CANON_WORK: dict[str, Sizes] = {
+    "q": lambda m, nr, na: m + na,
+    "G": lambda m, nr, na: nr * (m + na),
+    "h": lambda m, nr, na: nr,
+    "lb": lambda m, nr, na: m + na,
+    "ub": lambda m, nr, na: m + na,
+    "kb": lambda m, nr, na: m,
+    "n": lambda m, nr, na: nr,
+    "void": lambda m, nr, na: nr,  # 1.0: a row no variable moves
+    "void_bad": lambda m, nr, na: nr,  # 1.0: such a row, violated
+    "h_full": lambda m, nr, na: nr,
+    "cs": lambda m, nr, na: na,
+    "scalars": lambda m, nr, na: 2,  # s, capped (1.0 when a row was capped)
+}
+
+#: Fixed data of the certificate (variables ``v = (u, a)``, ``nv = m + na``), in order.
+KKT_CONST: dict[str, Sizes] = {
+    "Q": lambda m, nr, na: (m + na) ** 2,
+    "S": lambda m, nr, na: m + na,
+    "cost": lambda m, nr, na: na,
+    "lo": lambda m, nr, na: m + na,
+    "hi": lambda m, nr, na: m + na,
+    "E": lambda m, nr, na: nr * na,
+    "tols": lambda m, nr, na: 3,  # ACTIVE_RTOL, FEAS_RTOL, DUAL_RTOL
+}
+
+#: Failure codes of :func:`certify_fast` (a certified answer returns its count, >= 0).
+NONFINITE, NOT_CLEAN = -1, -2
+
+
+def pack(
+    fields: Mapping[str, Sizes], m: int, nr: int, na: int, values: Mapping[str, object]
+) -> np.ndarray:
+    """One float vector holding ``values`` in the order of ``fields`` (each raveled)."""
+    parts = []
+    for name, size in fields.items():
+        a = np.asarray(values[name], dtype=np.float64).ravel()
+        if a.size != size(m, nr, na):
+            raise ValueError(f"{name}: {a.size} entries, expected {size(m, nr, na)}")
+        parts.append(a)
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def views(
+    buf: np.ndarray, fields: Mapping[str, Sizes], m: int, nr: int, na: int
+) -> dict[str, np.ndarray]:
+    """Named views into ``buf`` laid out as ``fields`` (1-D each)."""
+    out, o = {}, 0
+    for name, size in fields.items():
+        n = size(m, nr, na)
+        out[name] = buf[o : o + n]
+        o += n
+    return out
+
+
+_jit = numba.njit(cache=True, nogil=True)
+
+
+@_jit
+def fill(
+    k: np.ndarray,
+    A: np.ndarray,
+    c: np.ndarray,
+    cf: np.ndarray,
+    dims: np.ndarray,
+    cap: float,
+    work: np.ndarray,
+) -> int:
+    """The canonical QP of the step ``(k, A, c)`` into ``work`` (:data:`CANON_WORK`).
+
+    Returns:
+        Flags: ``1`` when a row no variable moves is violated (the step is infeasible), ``2``
+        when a row far on the safe side was capped at ``cap``.
+    """
+    m, nr, na = dims[0], dims[1], dims[2]
+    nz = m + na
+    o = 0
+    lb = cf[o : o + m]
+    o += m
+    ub = cf[o : o + m]
+    o += m
+    D = cf[o : o + m]
+    o += m
+    Dinv = cf[o : o + m]
+    o += m
+    P = cf[o : o + m * m].reshape((m, m))
+    o += m * m
+    E = cf[o : o + nr * na].reshape((nr, na))
+    o += nr * na
+    weighted = cf[o : o + na]
+    o += na
+    sqrtW = cf[o : o + na]
+    o += na
+    first = cf[o : o + na]
+    o += na
+    first_coef = cf[o : o + na]
+    o += na
+    cost = cf[o : o + na]
+    o += na
+    lower = cf[o : o + na]
+    o += na
+    row_has_aux = cf[o : o + nr]
+    o += nr
+    has_bounds = cf[o] != 0.0
+    whiten = cf[o + 1] != 0.0
+
+    o = 0
+    q = work[o : o + nz]
+    o += nz
+    G = work[o : o + nr * nz].reshape((nr, nz))
+    o += nr * nz
+    h = work[o : o + nr]
+    o += nr
+    zlb = work[o : o + nz]
+    o += nz
+    zub = work[o : o + nz]
+    o += nz
+    kb = work[o : o + m]
+    o += m
+    n = work[o : o + nr]
+    o += nr
+    void = work[o : o + nr]
+    o += nr
+    void_bad = work[o : o + nr]
+    o += nr
+    h_full = work[o : o + nr]
+    o += nr
+    cs = work[o : o + na]
+    o += na
+    scalars = work[o : o + 2]
+
+    for j in range(m):
+        kj = k[j]
+        if has_bounds:
+            kj = min(max(kj, lb[j]), ub[j])
+        kb[j] = kj
+    # row norms in whitened coordinates and signed distances of kb [row units / norm]
+    smax = 0.0
+    for i in range(nr):
+        nn = 0.0
+        d = c[i]
+        for j in range(m):
+            a = A[i, j]
+            ad = a * Dinv[j] if whiten else a
+            nn += ad * ad
+            d += a * kb[j]
+        nn = math.sqrt(nn)
+        vd = 0.0
+        if nn == 0.0:
+            nn = 1.0
+            if row_has_aux[i] == 0.0:
+                vd = 1.0
+                d = min(d, 0.0)
+        void[i] = vd
+        void_bad[i] = 1.0 if (vd == 1.0 and d < 0.0) else 0.0
+        n[i] = nn
+        d /= nn
+        if -d > smax:
+            smax = -d
+        # void rows enter the QP as 0 <= 0 (their violation is fixed, whatever the input)
+        h[i] = 0.0 if vd == 1.0 else d
+    s = smax
+    if has_bounds and not s > 0.0:
+        pull = 0.0
+        width = -1.0
+        for j in range(m):
+            dk = k[j] - kb[j]
+            if whiten:
+                dk *= D[j]
+            pull = max(pull, abs(dk))
+            wj = (ub[j] - lb[j]) * D[j]
+            if math.isfinite(wj) and wj > width:
+                width = wj
+        s = min(pull, width) if width >= 0.0 else pull
+    if not (s > 0.0 and math.isfinite(s)):
+        s = 1.0
+    inv_s = 1.0 / s
+    for i in range(nr):
+        ni = n[i]
+        for j in range(m):
+            if void[i] == 1.0:
+                G[i, j] = 0.0
+            else:
+                a = A[i, j] * Dinv[j] if whiten else A[i, j]
+                G[i, j] = -a / ni
+        h[i] *= inv_s
+    for j in range(m):
+        if has_bounds:
+            dj = D[j] if whiten else 1.0
+            zlb[j] = (lb[j] - kb[j]) * dj * inv_s
+            zub[j] = (ub[j] - kb[j]) * dj * inv_s
+            # the nominal's pull: q_u = (2/s) D^-1 P (kb - k)
+            t = 0.0
+            for jl in range(m):
+                t += P[j, jl] * (kb[jl] - k[jl])
+            q[j] = 2.0 * inv_s * Dinv[j] * t
+        else:
+            zlb[j] = -np.inf
+            zub[j] = np.inf
+            q[j] = 0.0
+    for jj in range(na):
+        if weighted[jj] != 0.0:
+            csj = 1.0 / sqrtW[jj]
+        else:
+            csj = n[int(first[jj])] / first_coef[jj]
+        cs[jj] = csj
+        for i in range(nr):
+            G[i, m + jj] = -(E[i, jj] * csj) / n[i]
+        q[m + jj] = cost[jj] * csj * inv_s
+        zlb[m + jj] = lower[jj] / (s * csj)
+        zub[m + jj] = np.inf
+    capped = 0.0
+    for i in range(nr):
+        if h[i] > cap:
+            capped = 1.0
+    if capped != 0.0:
+        for i in range(nr):
+            h_full[i] = h[i]
+            h[i] = min(h[i], cap)
+    scalars[0] = s
+    scalars[1] = capped
+    bad = 0
+    for i in range(nr):
+        if void_bad[i] != 0.0:
+            bad = 1
+    return bad + (2 if capped != 0.0 else 0)
+
+
+@_jit
+def original(
+    z: np.ndarray,
+    kb: np.ndarray,
+    cs: np.ndarray,
+    Dinv: np.ndarray,
+    s: float,
+    whiten: bool,
+    v: np.ndarray,
+) -> bool:
+    """``v = (u, a)`` in the rows' units from the canonical ``z``; False if not finite."""
+    m, na = kb.shape[0], cs.shape[0]
+    fin = True
+    for j in range(m):
+        zj = z[j] * s
+        if whiten:
+            zj *= Dinv[j]
+        v[j] = zj + kb[j]
+        fin = fin and math.isfinite(v[j])
+    for jj in range(na):
+        v[m + jj] = z[m + jj] * (s * cs[jj])
+        fin = fin and math.isfinite(v[m + jj])
+    return fin
+
+
+@_jit
+def _cholesky(A: np.ndarray, n: int) -> bool:
+    """Lower Cholesky factor of ``A[:n, :n]`` in place; False unless clearly positive
+    definite (a pivot below 1e-13 of its diagonal entry: the caller's general path decides)."""
+    for j in range(n):
+        s = A[j, j]
+        for t in range(j):
+            s -= A[j, t] * A[j, t]
+        if not s > 1e-13 * abs(A[j, j]):
+            return False
+        d = math.sqrt(s)
+        A[j, j] = d
+        for i in range(j + 1, n):
+            t2 = A[i, j]
+            for t in range(j):
+                t2 -= A[i, t] * A[j, t]
+            A[i, j] = t2 / d
+    return True
+
+
+@_jit
+def _cho_solve(L: np.ndarray, n: int, b: np.ndarray) -> None:
+    """Solve ``L L^T x = b`` in place (``L`` from :func:`_cholesky`)."""
+    for i in range(n):
+        t = b[i]
+        for j in range(i):
+            t -= L[i, j] * b[j]
+        b[i] = t / L[i, i]
+    for i in range(n - 1, -1, -1):
+        t = b[i]
+        for j in range(i + 1, n):
+            t -= L[j, i] * b[j]
+        b[i] = t / L[i, i]
+
+
+@_jit
+def certify_fast(
+    k: np.ndarray,
+    A: np.ndarray,
+    c: np.ndarray,
+    v0: np.ndarray,
+    kc: np.ndarray,
+    dims: np.ndarray,
+    v: np.ndarray,
+    act: np.ndarray,
+) -> int:
+    """The exact optimum on the active set of the candidate ``v0``, if it is a KKT point.
+
+    Writes the optimum into ``v`` and the active constraints, sorted, into ``act[:count]``:
+    ``i < nr`` for row i, ``nr + j`` for input j at its lower bound, ``nr + m + j`` at its upper
+    bound (the encoding of :attr:`cbfkit.qp.result.QPResult.active`; auxiliary columns at a
+    bound are not listed).
+
+    Returns:
+        ``count >= 0`` when certified; :data:`NONFINITE` (``v0`` not finite) or
+        :data:`NOT_CLEAN` (a singular or ill-conditioned system, a wrong active set, or a check
+        that failed: the general iteration of :class:`cbfkit.qp.verify.KKT` decides).
+    """
+    m, nr, na = dims[0], dims[1], dims[2]
+    nv = m + na
+    o = 0
+    Q = kc[o : o + nv * nv].reshape((nv, nv))
+    o += nv * nv
+    S = kc[o : o + nv]
+    o += nv
+    cost = kc[o : o + na]
+    o += na
+    lo = kc[o : o + nv]
+    o += nv
+    hi = kc[o : o + nv]
+    o += nv
+    E = kc[o : o + nr * na].reshape((nr, na))
+    o += nr * na
+    active_rtol, feas_rtol, dual_rtol = kc[o], kc[o + 1], kc[o + 2]
+
+    for j in range(nv):
+        if not math.isfinite(v0[j]):
+            return NONFINITE
+    # M = [A E]; f = (-2 P k, cost)
+    M = np.empty((nr, nv))
+    for i in range(nr):
+        for j in range(m):
+            M[i, j] = A[i, j]
+        for jj in range(na):
+            M[i, m + jj] = E[i, jj]
+    f = np.empty(nv)
+    for j in range(m):
+        t = 0.0
+        for jl in range(m):
+            t -= Q[j, jl] * k[jl]
+        f[j] = t
+    for jj in range(na):
+        f[m + jj] = cost[jj]
+    # the candidate's active set
+    for j in range(nv):
+        v[j] = min(max(v0[j], lo[j]), hi[j])
+    nw = 0
+    W = np.empty(nr, dtype=np.int64)
+    for i in range(nr):
+        r = c[i]
+        sc = abs(c[i])
+        for j in range(nv):
+            t = M[i, j] * v[j]
+            r += t
+            sc += abs(M[i, j]) * abs(v[j])
+        if r <= active_rtol * sc:
+            W[nw] = i
+            nw += 1
+    nf = 0
+    F = np.empty(nv, dtype=np.int64)
+    at = np.zeros(nv, dtype=np.int64)  # 1: at the lower bound, 2: at the upper bound
+    for j in range(nv):
+        vs = max(active_rtol * abs(v[j]), 1e-300)
+        if v[j] - lo[j] <= vs:
+            at[j] = 1
+            v[j] = lo[j]
+        elif hi[j] - v[j] <= vs:
+            at[j] = 2
+            v[j] = hi[j]
+        else:
+            F[nf] = j
+            nf += 1
+    # whitened reduced Hessian (unit diagonal) and its Cholesky factor
+    QF = np.empty((nf, nf))
+    for a in range(nf):
+        for b in range(nf):
+            QF[a, b] = S[F[a]] * Q[F[a], F[b]] * S[F[b]]
+    if not _cholesky(QF, nf):
+        return NOT_CLEAN
+    g0 = np.empty(nf)
+    for a in range(nf):
+        ja = F[a]
+        t = f[ja]
+        for j in range(nv):
+            t += Q[ja, j] * v[j]
+        g0[a] = t * S[ja]
+    d = np.empty(nf)
+    lam = np.zeros(nw)
+    if nw > 0:
+        # X = QF^-1 MW^T (nf, nw); K = MW X; lam = K^-1 (X^T g0 - r_W); d = X lam - QF^-1 g0
+        X = np.empty((nf, nw))
+        col = np.empty(nf)
+        for w in range(nw):
+            i = W[w]
+            for a in range(nf):
+                col[a] = M[i, F[a]] * S[F[a]]
+            _cho_solve(QF, nf, col)
+            for a in range(nf):
+                X[a, w] = col[a]
+        K = np.empty((nw, nw))
+        rhs = np.empty(nw)
+        for w1 in range(nw):
+            i1 = W[w1]
+            for w2 in range(nw):
+                t = 0.0
+                for a in range(nf):
+                    t += M[i1, F[a]] * S[F[a]] * X[a, w2]
+                K[w1, w2] = t
+            t = 0.0
+            for a in range(nf):
+                t += X[a, w1] * g0[a]
+            rw = c[i1]
+            for j in range(nv):
+                rw += M[i1, j] * v[j]
+            rhs[w1] = t - rw
+        if not _cholesky(K, nw):
+            return NOT_CLEAN
+        _cho_solve(K, nw, rhs)
+        for w in range(nw):
+            lam[w] = rhs[w]
+        for a in range(nf):
+            d[a] = g0[a]
+        _cho_solve(QF, nf, d)
+        for a in range(nf):
+            t = -d[a]
+            for w in range(nw):
+                t += X[a, w] * lam[w]
+            d[a] = t
+    else:
+        for a in range(nf):
+            d[a] = g0[a]
+        _cho_solve(QF, nf, d)
+        for a in range(nf):
+            d[a] = -d[a]
+    for a in range(nf):
+        ja = F[a]
+        v[ja] += S[ja] * d[a]
+        if not math.isfinite(v[ja]) or v[ja] < lo[ja] or v[ja] > hi[ja]:
+            return NOT_CLEAN
+    # feasibility in the rows' units, each row against its own terms
+    r = np.empty(nr)
+    sc = np.empty(nr)
+    for i in range(nr):
+        ri = c[i]
+        si = abs(c[i])
+        for j in range(nv):
+            t = M[i, j] * v[j]
+            ri += t
+            si += abs(t)
+        r[i] = ri
+        sc[i] = si
+        if ri / max(si, 1e-300) < -feas_rtol:
+            return NOT_CLEAN
+    # multipliers, in whitened gradient units
+    gs = 0.0
+    g = np.empty(nv)
+    for j in range(nv):
+        t = 0.0
+        for jl in range(nv):
+            t += Q[j, jl] * v[jl]
+        gs = max(gs, abs(S[j] * t), abs(S[j] * f[j]))
+        g[j] = t + f[j]
+    tol = dual_rtol * max(gs, 1e-300)
+    for w in range(nw):
+        i = W[w]
+        nm = 0.0
+        for j in range(nv):
+            nm = max(nm, abs(M[i, j] * S[j]))
+        if lam[w] * nm < -tol:
+            return NOT_CLEAN
+        for j in range(nv):
+            g[j] -= M[i, j] * lam[w]
+        if r[i] - 1e-9 * sc[i] > 0.0:
+            return NOT_CLEAN  # an imposed row left its boundary: the solve was not exact
+    for j in range(nv):
+        gj = g[j] * S[j]
+        if at[j] == 1 and gj < -tol:
+            return NOT_CLEAN
+        if at[j] == 2 and -gj < -tol:
+            return NOT_CLEAN
+    count = 0
+    for w in range(nw):
+        act[count] = W[w]
+        count += 1
+    for side in range(1, 3):
+        for j in range(m):
+            if at[j] == side:
+                act[count] = nr + (side - 1) * m + j
+                count += 1
+    return count
+
+
+@_jit
+def all_finite(z: np.ndarray) -> bool:
+    """Whether every entry of the 1-D ``z`` is finite."""
+    for j in range(z.shape[0]):
+        if not math.isfinite(z[j]):
+            return False
+    return True
