@@ -329,11 +329,11 @@ class SafetyFilter:
             if min(vals[gv]) >= 0.0 and (not bounded or self._within_bounds(k)):
                 return k, None
         A = rows.A
-        c = rows.c.copy()
+        c = rows.c  # the buffer's view: replaced, never written, below
         if wv is not None:
-            c += rows.Le @ wv
+            c = c + rows.Le @ wv
         if margin is not None:
-            c -= margin
+            c = c - margin
         if self._clf is not None:  # the CLF rows after the barrier rows
             try:
                 A, c = self._clf.stack(xs, A, c, wv)

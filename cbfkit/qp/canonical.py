@@ -49,6 +49,8 @@ class Canonical:
         any_void_bad: Whether any row of ``void_bad`` is set.
         capped: Whether a row's right-hand side was capped at :data:`H_CAP` (``h_full`` keeps
             the uncapped values).
+        upper, lower: ``[ub; h]`` and ``[lb; -inf]``, stacked views of the same memory (for
+            backends that take the box and the rows as one constraint vector).
     """
 
     def __init__(self, layout: Layout) -> None:
@@ -98,6 +100,11 @@ class Canonical:
         self._void, self._void_bad, self._scalars = w["void"], w["void_bad"], w["scalars"]
         self.lb[...] = -np.inf
         self.ub[...] = np.inf
+        w["none"][...] = -np.inf
+        at = kernels.offsets(kernels.CANON_WORK, m, nr, na)
+        # [ub; h] and [lb; -inf]: the same memory as ub, h and lb, stacked
+        self.upper = self._work[at["ub"] : at["ub"] + nz + nr]
+        self.lower = self._work[at["lb"] : at["lb"] + nz + nr]
         self.n[...] = 1.0
         self._scalars[0] = 1.0
         self.any_void_bad = False

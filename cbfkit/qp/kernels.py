@@ -38,6 +38,7 @@ __all__ = [
     "all_finite",
     "certify_fast",
     "fill",
+    "offsets",
     "original",
     "pack",
     "views",
@@ -63,13 +64,16 @@ CANON_CONST: dict[str, Sizes] = {
     "flags": lambda m, nr, na: 2,  # has_bounds, whiten
 }
 
-#: Outputs of the canonical fill, in order (``G`` is (nr, m + na), row-major).
+#: Outputs of the canonical fill, in order (``G`` is (nr, m + na), row-major). ``ub, h`` and
+#: ``lb, none`` are adjacent: ``[ub; h]`` and ``[lb; -inf]`` are the stacked bounds of solvers
+#: that take the box and the rows as one constraint vector (DAQP), without a copy.
 CANON_WORK: dict[str, Sizes] = {
     "q": lambda m, nr, na: m + na,
     "G": lambda m, nr, na: nr * (m + na),
+    "ub": lambda m, nr, na: m + na,
     "h": lambda m, nr, na: nr,
     "lb": lambda m, nr, na: m + na,
-    "ub": lambda m, nr, na: m + na,
+    "none": lambda m, nr, na: nr,  # -inf: the rows' lower bounds
     "kb": lambda m, nr, na: m,
     "n": lambda m, nr, na: nr,
     "void": lambda m, nr, na: nr,  # 1.0: a row no variable moves
@@ -107,16 +111,21 @@ def pack(
     return np.concatenate(parts) if parts else np.zeros(0)
 
 
+def offsets(fields: Mapping[str, Sizes], m: int, nr: int, na: int) -> dict[str, int]:
+    """Where each field of ``fields`` starts in its packed vector."""
+    out, o = {}, 0
+    for name, size in fields.items():
+        out[name] = o
+        o += size(m, nr, na)
+    return out
+
+
 def views(
     buf: np.ndarray, fields: Mapping[str, Sizes], m: int, nr: int, na: int
 ) -> dict[str, np.ndarray]:
     """Named views into ``buf`` laid out as ``fields`` (1-D each)."""
-    out, o = {}, 0
-    for name, size in fields.items():
-        n = size(m, nr, na)
-        out[name] = buf[o : o + n]
-        o += n
-    return out
+    start = offsets(fields, m, nr, na)
+    return {name: buf[start[name] : start[name] + f(m, nr, na)] for name, f in fields.items()}
 
 
 _jit = numba.njit(cache=True, nogil=True)
@@ -175,12 +184,12 @@ def fill(
     o += nz
     G = work[o : o + nr * nz].reshape((nr, nz))
     o += nr * nz
+    zub = work[o : o + nz]
+    o += nz
     h = work[o : o + nr]
     o += nr
     zlb = work[o : o + nz]
-    o += nz
-    zub = work[o : o + nz]
-    o += nz
+    o += nz + nr
     kb = work[o : o + m]
     o += m
     n = work[o : o + nr]

@@ -44,6 +44,9 @@ from .verify import FEAS_RTOL, KKT, Certified, row_scale
 
 __all__ = ["QPSolver"]
 
+_NO_AUX = np.zeros(0)
+_NO_AUX.flags.writeable = False
+
 #: A least violation below this fraction of the rows' terms may be the phase-1 solver's error:
 #: a verified feasible optimum is then looked for before INFEASIBLE is said.
 LV_RTOL = 1e-6
@@ -81,6 +84,8 @@ class QPSolver:
             opts[native_limit] = float(time_limit)
         self._options = opts
         self.backend = make(name, self.canon.H, layout.nr, opts)
+        cn = self.canon
+        self.backend.bind(cn.h, cn.lb, cn.ub, cn.upper, cn.lower)
         self.kkt = KKT(
             layout.P, layout.lb, layout.ub, layout.E, layout.weight, layout.cost, layout.lower
         )
@@ -105,12 +110,12 @@ class QPSolver:
         iters = 0
         if not cn.any_void_bad:
             z, _y, outcome, raw, iters, _dt = self.backend.attempt(cn.q, cn.G, cn.h, cn.lb, cn.ub)
-            if self._over(t0):
+            if self.time_limit is not None and self._over(t0):
                 return self._failed(k, None, t0, iters, self._budget_reason(t0))
             if outcome == base.SOLVED:
                 cert = self.kkt.certify(k, A, c, cn.original(z))  # type: ignore[arg-type]
                 if cert is not None:
-                    return self._result(cert, A, c, Status.FILTERED, iters, t0)
+                    return self._result(cert, Status.FILTERED, iters, t0)
                 log.append(f"{self.name}: {raw!r}, not verified in the rows' units")
             else:
                 log.append(f"{self.name}: {base._OUTCOME_NAMES[outcome]} ({raw!r})")
@@ -167,7 +172,7 @@ class QPSolver:
             # within the phase-1 solver's accuracy of feasible: is there a verified optimum?
             cert2 = self.kkt.certify(k, A, c, cert.v)
             if cert2 is not None:
-                return self._result(cert2, A, c, Status.FILTERED, iters, t0)
+                return self._result(cert2, Status.FILTERED, iters, t0)
         if worst > FEAS_RTOL or cn.any_void_bad:
             # an inexact phase 1 can stop short of the least violation: a claim of infeasibility
             # stands only if the exact active-set iteration from the projected nominal finds no
@@ -175,8 +180,8 @@ class QPSolver:
             if not cn.any_void_bad:
                 alt = self.kkt.certify(k, A, c, self._start())
                 if alt is not None:
-                    return self._result(alt, A, c, Status.FILTERED, iters, t0)
-            return self._result(cert, A, c, Status.INFEASIBLE, iters, t0, "; ".join(log))
+                    return self._result(alt, Status.FILTERED, iters, t0)
+            return self._result(cert, Status.INFEASIBLE, iters, t0, "; ".join(log))
         log.append("feasible to rounding, but the optimum was not verified")
         return None
 
@@ -288,7 +293,7 @@ class QPSolver:
             cert = self.kkt.certify(k, A, c, v)
             if cert is not None:
                 self._warn_once(log)
-                return self._result(cert, A, c, Status.FILTERED, iters, t0)
+                return self._result(cert, Status.FILTERED, iters, t0)
             log.append(f"reference: {raw!r}, not verified in the rows' units")
         else:
             v = None
@@ -297,33 +302,30 @@ class QPSolver:
         cert = self.kkt.certify(k, A, c, self._start())
         if cert is not None:
             self._warn_once(log)
-            return self._result(cert, A, c, Status.FILTERED, iters, t0)
+            return self._result(cert, Status.FILTERED, iters, t0)
         return self._failed(k, None if v is None else v[: self.m], t0, iters, "; ".join(log))
 
     # --- results -----------------------------------------------------------------------------
 
     def _result(
-        self,
-        cert: Certified,
-        A: np.ndarray,
-        c: np.ndarray,
-        status: Status,
-        iters: int,
-        t0: float,
-        reason: str = "",
+        self, cert: Certified, status: Status, iters: int, t0: float, reason: str = ""
     ) -> QPResult:
-        m = self.m
-        L = self.layout
-        v = cert.v
-        aux = v[m:].copy()
-        if status is Status.FILTERED and L.slack_cols.size and np.any(aux[L.slack_cols] > 0.0):
-            status = Status.RELAXED
+        m, L = self.m, self.layout
+        v = cert.v  # a fresh array of each certification: its parts need no copy
         active = cert.active
-        if L.slack_cols.size:  # a relaxed row counts as active
-            used = {int(L.slack_rows[i]) for i, j in enumerate(L.slack_cols) if aux[j] > 0.0}
-            active = tuple(sorted(used.union(active)))
+        if L.na:
+            aux = v[m:]
+            if L.slack_cols.size and np.any(aux[L.slack_cols] > 0.0):
+                if status is Status.FILTERED:
+                    status = Status.RELAXED
+                # a relaxed row counts as active
+                used = {int(L.slack_rows[i]) for i, j in enumerate(L.slack_cols) if aux[j] > 0.0}
+                active = tuple(sorted(used.union(active)))
+            u = v[:m]
+        else:
+            aux, u = _NO_AUX, v
         return QPResult(
-            v[:m].copy(),
+            u,
             status,
             aux,
             active,

@@ -174,6 +174,14 @@ class Backend:
         self.options = merged
         self._setup()
 
+    def bind(
+        self, h: FloatArray, lb: FloatArray, ub: FloatArray, upper: FloatArray, lower: FloatArray
+    ) -> None:
+        """Declare that the caller keeps its step data in ``h, lb, ub`` and their stacked
+        views ``upper = [ub; h]``, ``lower = [lb; -inf]`` (the same memory): a backend whose
+        native form stacks the box and the rows reads those views instead of copying, when it
+        is passed exactly these arrays. The default ignores it."""
+
     # -- subclass hooks -------------------------------------------------------------------
 
     def _setup(self) -> None:

@@ -5,7 +5,9 @@ exact up to rounding once its working set is right, and the fastest backend here
 ``blower <= [z; G z] <= bupper`` (the first nz entries are simple bounds), so two preallocated
 stacks ``[ub; h]`` and ``[lb; -inf]`` are refilled in place (three copies) and the model is
 updated with ``Model.update(f=q, A=G, bupper, blower)``; it is set up at the first solve (and
-again after a rejected update or for a cold re-solve).
+again after a rejected update or for a cold re-solve). A caller that keeps the stacks itself
+(:meth:`~cbfkit.qp.backends.base.Backend.bind`, the filter's canonical form does) saves the
+copies.
 
 Settings (defaults of this module, DAQP 0.11 names): ``primal_tol = 1e-9`` (DAQP's default is
 1e-6) and ``eta_prox = 1e-12`` (DAQP's default -1, automatic); the rest at DAQP's defaults
@@ -85,11 +87,12 @@ class DaqpBackend(Backend):
             ) from exc
         self.native = model
         nz, nc = self.nz, self.nc
-        self._bu = np.empty(nz + nc)
-        self._bl = np.full(nz + nc, -np.inf)
+        self._own_bu = self._bu = np.empty(nz + nc)
+        self._own_bl = self._bl = np.full(nz + nc, -np.inf)
         self._bu_box = self._bu[:nz]
         self._bu_row = self._bu[nz:]
         self._bl_box = self._bl[:nz]
+        self._bound: tuple[FloatArray, ...] | None = None
         self._sense = np.zeros(nz + nc, dtype=np.intc)
         self._H = np.array(self.H)  # DAQP's setup takes a writable buffer
         self._ready = False
@@ -153,8 +156,19 @@ class DaqpBackend(Backend):
         self._fill(h, lb, ub)
         return self._setup_solve(q, G)
 
+    def bind(
+        self, h: FloatArray, lb: FloatArray, ub: FloatArray, upper: FloatArray, lower: FloatArray
+    ) -> None:
+        self._bound = (h, lb, ub, upper, lower)
+
     def _fill(self, h: FloatArray, lb: FloatArray, ub: FloatArray) -> None:
-        """Refill the stacked bounds ``[ub; h]`` and ``[lb; -inf]`` in place."""
+        """Point at the stacked bounds ``[ub; h]`` and ``[lb; -inf]``: the caller's bound views
+        when these are its arrays (:meth:`bind`), else this backend's own, refilled."""
+        bound = self._bound
+        if bound is not None and h is bound[0] and lb is bound[1] and ub is bound[2]:
+            self._bu, self._bl = bound[3], bound[4]
+            return
+        self._bu, self._bl = self._own_bu, self._own_bl
         self._bu_box[...] = ub
         self._bu_row[...] = h
         self._bl_box[...] = lb
