@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import sympy as sp
 
-from .. import codegen
+from .. import codegen, tape
 from ..errors import DimensionError
 from ..symbolic._sym import as_expr
 from ..symbolic.lie import HOCBFRow
@@ -45,6 +45,7 @@ class CompiledRows:
         model: The disturbance model (None, ``"known"``, Estimated, Bounded).
         residuals: Also compile ``A k + c`` (for the decision without arrays).
         cse: Share common subexpressions.
+        use_tape: Also translate the function into a tape (:meth:`run`), when it translates.
     """
 
     def __init__(
@@ -55,6 +56,8 @@ class CompiledRows:
         model: Any,
         residuals: bool,
         cse: bool,
+        *,
+        use_tape: bool = True,
     ) -> None:
         m, q, nb = system.m, system.q, len(rows)
         self.m, self.nb = m, nb
@@ -140,12 +143,37 @@ class CompiledRows:
         k_idx = range(k0)
         self.k_in_vals = [pos[i] for i in k_idx] if k0 and all(i in pos for i in k_idx) else None
         self.consts: Any = None
+        self.tape: tape.Tape | None = None
+        if use_tape:
+            self._tape_setup(system.n)
         self.prepare([system.params[s] for s in self.param_syms])
+
+    def _tape_setup(self, n: int) -> None:
+        """The generated function as a tape (:mod:`cbfkit.tape`), when it translates."""
+        try:
+            tp = tape.translate(self.fn.__cbfkit_source__)
+        except tape.TapeError:
+            return
+        if len(tp.arg_regs) != 2 or len(tp.arg_regs[0]) != n:
+            return
+        self.tape = tp
+        self._x_regs = np.array(tp.arg_regs[0], dtype=np.int64)
+        self._p_regs = np.array(tp.arg_regs[1], dtype=np.int64)
+        self._out_regs = np.array(tp.out_regs, dtype=np.int64)
+        # the outputs the nominal decision needs: all residuals, when all are state-dependent
+        pos = {i: j for j, i in enumerate(self.varying)}
+        g_idx = range(self.sl_g.start, self.sl_g.stop)
+        check = [pos[i] for i in g_idx] if self.has_g and all(i in pos for i in g_idx) else []
+        self._check = np.array(check, dtype=np.int64)
+        self.tape_checks = bool(check)
+        self._regs = tp.init.copy()
 
     def prepare(self, p: list[float]) -> None:
         """Set the parameter values: the prepared constants and the state-independent outputs."""
         self.p = p
         self.consts = self.fn.prepare(p)
+        if self.tape is not None:
+            self._regs[self._p_regs] = self.consts
         if self._const_fn is not None:
             self.flat[np.array(self.constant, dtype=np.intp)] = self._const_fn(p)
 
@@ -163,6 +191,36 @@ class CompiledRows:
             raise _nonfinite_rows(xs, "")
         self.flat[self._var_idx] = vals
         return vals
+
+    def run(self, x: np.ndarray, xs: list[float]) -> float:
+        """:meth:`evaluate` by the tape (``self.tape`` must exist): fill the buffer.
+
+        Args:
+            x: The state as a float64 array, shape (n,).
+            xs: The same state as floats (for the error message).
+
+        Returns:
+            The least residual at the nominal (``inf`` when they are not all tape outputs).
+
+        Raises:
+            DimensionError: an output is not finite (the Python function, re-run, names why).
+        """
+        tp = self.tape
+        low = tape.run(
+            tp.ops,  # type: ignore[union-attr]
+            self._regs,
+            x,
+            self._x_regs,
+            self._out_regs,
+            self._var_idx,
+            self.flat,
+            self._check,
+        )
+        if low != low:  # not finite: the Python function raises the precise error
+            vals = self.evaluate(xs)
+            gv = self.g_in_vals
+            return min(vals[gv]) if gv is not None and self.tape_checks else math.inf
+        return low
 
     def finite_constants(self) -> bool:
         """Whether the state-independent outputs are finite at the current parameters."""

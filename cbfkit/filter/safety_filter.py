@@ -48,6 +48,8 @@ from .fastpath import clip_function, no_clip
 from .result import FilterResult, Status
 from .rows import CompiledRows, nominal_exprs
 
+_F64 = np.dtype(np.float64)
+
 __all__ = ["FilterResult", "SafetyFilter", "Status"]
 
 _STATUS = tuple(Status)
@@ -171,9 +173,11 @@ class SafetyFilter:
             self.disturbance,
             not self._solver.exact and not self.clfs,
             cse,
+            use_tape=self.solver != "interval",  # the one-input path stays on Python floats
         )
         self._w_runtime = self._rows.w_runtime
         self._float_path = self.solver == "interval"
+        self._use_tape = self._rows.tape is not None
         self._fused = (
             self._float_path
             and not self._solver.soft
@@ -261,13 +265,18 @@ class SafetyFilter:
             f"expression at this state). Fix: check the model's domain."
         )
 
-    def _nominal(self, xs: list[float], vals: tuple[float, ...], t: float, u_nominal: Any) -> Any:
-        """k as a list of m finite floats."""
+    def _nominal(
+        self, xs: list[float], vals: tuple[float, ...] | None, t: float, u_nominal: Any
+    ) -> Any:
+        """k as a list of m finite floats (``vals``: the rows' outputs, None to read the
+        buffer)."""
         if u_nominal is not None:
             k = checks.float_array(u_nominal, (self.m,), "u_nominal").tolist()
         elif self._k_symbolic:
             kv = self._rows.k_in_vals
-            return [vals[i] for i in kv] if kv is not None else self._rows.k.tolist()
+            if kv is not None and vals is not None:
+                return [vals[i] for i in kv]
+            return self._rows.k.tolist()
         else:
             k = checks.float_array(
                 self._nominal_fn(t, np.array(xs)), (self.m,), "nominal(t, x)"
@@ -315,19 +324,37 @@ class SafetyFilter:
         )
 
     def _step(
-        self, xs: list[float], t: float, u_nominal: Any, w: Any, margin: np.ndarray | None
+        self,
+        xs: list[float],
+        t: float,
+        u_nominal: Any,
+        w: Any,
+        margin: np.ndarray | None,
+        x: Any = None,
     ) -> tuple[list[float], QPResult | None]:
-        """One step on a validated state: ``(k, result)``; result None means NOMINAL (u = k)."""
+        """One step on a validated state ``xs`` (``x``: the caller's array, if any): ``(k,
+        result)``; result None means NOMINAL (u = k)."""
         rows = self._rows
-        vals = rows.evaluate(xs)
-        k = self._nominal(xs, vals, t, u_nominal)
-        wv = self._runtime_w(xs, t, w)
-        plain = u_nominal is None and margin is None and wv is None
         bounded = self.layout.has_bounds
-        gv = rows.g_in_vals
-        if plain and gv is not None:  # decided on floats, without arrays
-            if min(vals[gv]) >= 0.0 and (not bounded or self._within_bounds(k)):
+        if self._use_tape:  # the rows by the compiled tape, straight into the buffer
+            xa = x if type(x) is np.ndarray and x.dtype is _F64 else np.array(xs)
+            low = rows.run(xa, xs)
+            k = self._nominal(xs, None, t, u_nominal)
+            wv = self._runtime_w(xs, t, w)
+            plain = u_nominal is None and margin is None and wv is None
+            decided = plain and rows.tape_checks
+            if decided and low >= 0.0 and (not bounded or self._within_bounds(k)):
                 return k, None
+        else:
+            vals = rows.evaluate(xs)
+            k = self._nominal(xs, vals, t, u_nominal)
+            wv = self._runtime_w(xs, t, w)
+            plain = u_nominal is None and margin is None and wv is None
+            gv = rows.g_in_vals
+            decided = plain and gv is not None
+            if decided:  # decided on floats, without arrays
+                if min(vals[gv]) >= 0.0 and (not bounded or self._within_bounds(k)):  # type: ignore[index]
+                    return k, None
         A = rows.A
         c = rows.c  # the buffer's view: replaced, never written, below
         if wv is not None:
@@ -348,7 +375,7 @@ class SafetyFilter:
                 return k, None
             res = self._solver.result(u, slack, feasible, active)
         else:
-            if not (plain and gv is not None):
+            if not decided:
                 g = A @ kv + c
                 if min(g.tolist()) >= 0.0 and (not bounded or self._within_bounds(k)):
                     return k, None
@@ -442,9 +469,10 @@ class SafetyFilter:
         """
         t0 = time.perf_counter()
         xs = self._state(x)
-        t = checks.time(t)
+        if t != 0.0 or type(t) is not float:
+            t = checks.time(t)
         mg = None if margin is None else checks.margin(margin, (self.nb,))
-        k, res = self._step(xs, t, u_nominal, w, mg)
+        k, res = self._step(xs, t, u_nominal, w, mg, x)
         psi = self._rows.psi.copy()
         if res is None:
             kv = np.array(k, dtype=float)
@@ -463,8 +491,8 @@ class SafetyFilter:
             res.u,
             np.array(k, dtype=float),
             res.status,
-            tuple(names[i] for i in res.active),
-            self._slack(res),
+            tuple([names[i] for i in res.active]),
+            self._slack(res) if self.layout.slack_cols.size else self._no_slack,
             psi,
             time.perf_counter() - t0,
             res.iterations,

@@ -137,7 +137,7 @@ class Canonical:
     def original(self, z: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``v = (u, a)`` in the rows' units from a canonical ``z``, shape (m + na,)."""
         v = np.empty(self.nz) if out is None else out
-        kernels.original(z, self.kb, self.cs, self.Dinv, self.s, self.whiten, v)
+        kernels.original(z, self.kb, self.cs, self.Dinv, self._scalars, self.whiten, v)
         return v
 
     def relax(self, viol: np.ndarray) -> None:

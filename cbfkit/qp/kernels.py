@@ -307,12 +307,14 @@ def original(
     kb: np.ndarray,
     cs: np.ndarray,
     Dinv: np.ndarray,
-    s: float,
+    scalars: np.ndarray,
     whiten: bool,
     v: np.ndarray,
 ) -> bool:
-    """``v = (u, a)`` in the rows' units from the canonical ``z``; False if not finite."""
+    """``v = (u, a)`` in the rows' units from the canonical ``z`` (``scalars[0]`` the scale
+    ``s`` of :data:`CANON_WORK`); False if not finite."""
     m, na = kb.shape[0], cs.shape[0]
+    s = scalars[0]
     fin = True
     for j in range(m):
         zj = z[j] * s

@@ -85,7 +85,7 @@ class QPSolver:
         self._options = opts
         self.backend = make(name, self.canon.H, layout.nr, opts)
         cn = self.canon
-        self.backend.bind(cn.h, cn.lb, cn.ub, cn.upper, cn.lower)
+        self.backend.bind(cn.q, cn.G, cn.h, cn.lb, cn.ub, cn.upper, cn.lower)
         self.kkt = KKT(
             layout.P, layout.lb, layout.ub, layout.E, layout.weight, layout.cost, layout.lower
         )

@@ -70,6 +70,7 @@ FAILED = 3  # anything else (numerical failure, dual infeasible, ...)
 _OUTCOME_NAMES = ("solved", "claims infeasible", "limit reached", "failed")
 
 _INF = math.inf
+_F64 = np.dtype(np.float64)
 
 #: A residual ``r = G z - h`` (or bound residual) in ``(-AMBIGUOUS_HI, -AMBIGUOUS_LO)`` marks a
 #: row that is neither clearly active nor clearly inactive (see ``Backend._polished``).
@@ -164,6 +165,7 @@ class Backend:
         self.tol = tol
         self.fallback = fallback
         self.native: Any = None
+        self._bound: tuple[FloatArray, ...] | None = None
         self._warned = False
         self._s1 = (self.nz,)
         self._s2 = (nc, self.nz)
@@ -175,12 +177,31 @@ class Backend:
         self._setup()
 
     def bind(
-        self, h: FloatArray, lb: FloatArray, ub: FloatArray, upper: FloatArray, lower: FloatArray
+        self,
+        q: FloatArray,
+        G: FloatArray,
+        h: FloatArray,
+        lb: FloatArray,
+        ub: FloatArray,
+        upper: FloatArray,
+        lower: FloatArray,
     ) -> None:
-        """Declare that the caller keeps its step data in ``h, lb, ub`` and their stacked
-        views ``upper = [ub; h]``, ``lower = [lb; -inf]`` (the same memory): a backend whose
-        native form stacks the box and the rows reads those views instead of copying, when it
-        is passed exactly these arrays. The default ignores it."""
+        """Declare that the caller keeps its step data in ``q, G, h, lb, ub`` (of this
+        backend's shapes, checked here once) and in the stacked views ``upper = [ub; h]``,
+        ``lower = [lb; -inf]`` of the same memory. When exactly these arrays are passed, the
+        shapes are not re-checked, and a backend whose native form stacks the box and the
+        rows reads the views instead of copying (:meth:`_bound_stacks`)."""
+        self._check_shapes(q, G, h, lb, ub)
+        self._bound = (q, G, h, lb, ub, upper, lower)
+
+    def _bound_stacks(
+        self, h: FloatArray, lb: FloatArray, ub: FloatArray
+    ) -> tuple[FloatArray, FloatArray] | None:
+        """The caller's ``[ub; h]`` and ``[lb; -inf]`` when these are its bound arrays."""
+        b = self._bound
+        if b is not None and h is b[2] and lb is b[3] and ub is b[4]:
+            return b[5], b[6]
+        return None
 
     # -- subclass hooks -------------------------------------------------------------------
 
@@ -301,7 +322,9 @@ class Backend:
             DimensionError: wrong shapes of the data (before any native call).
             SolverError: the native solver raised (chained).
         """
-        self._check_shapes(q, G, h, lb, ub)
+        b = self._bound
+        if b is None or q is not b[0] or G is not b[1] or h is not b[2]:
+            self._check_shapes(q, G, h, lb, ub)
         att = self._checked(self._solve(q, G, h, lb, ub))
         if att[2] != SOLVED and self.stateful:
             spent = att[5]
@@ -320,7 +343,7 @@ class Backend:
             ) from exc
         if outcome == SOLVED:
             try:
-                if type(z) is not np.ndarray or z.dtype != np.float64:
+                if type(z) is not np.ndarray or z.dtype is not _F64:
                     z = np.asarray(z, dtype=np.float64)
                 ok = z.shape == self._s1 and all_finite(z)
             except (TypeError, ValueError):

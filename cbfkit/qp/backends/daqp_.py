@@ -92,7 +92,6 @@ class DaqpBackend(Backend):
         self._bu_box = self._bu[:nz]
         self._bu_row = self._bu[nz:]
         self._bl_box = self._bl[:nz]
-        self._bound: tuple[FloatArray, ...] | None = None
         self._sense = np.zeros(nz + nc, dtype=np.intc)
         self._H = np.array(self.H)  # DAQP's setup takes a writable buffer
         self._ready = False
@@ -156,17 +155,12 @@ class DaqpBackend(Backend):
         self._fill(h, lb, ub)
         return self._setup_solve(q, G)
 
-    def bind(
-        self, h: FloatArray, lb: FloatArray, ub: FloatArray, upper: FloatArray, lower: FloatArray
-    ) -> None:
-        self._bound = (h, lb, ub, upper, lower)
-
     def _fill(self, h: FloatArray, lb: FloatArray, ub: FloatArray) -> None:
         """Point at the stacked bounds ``[ub; h]`` and ``[lb; -inf]``: the caller's bound views
         when these are its arrays (:meth:`bind`), else this backend's own, refilled."""
-        bound = self._bound
-        if bound is not None and h is bound[0] and lb is bound[1] and ub is bound[2]:
-            self._bu, self._bl = bound[3], bound[4]
+        stacks = self._bound_stacks(h, lb, ub)
+        if stacks is not None:
+            self._bu, self._bl = stacks
             return
         self._bu, self._bl = self._own_bu, self._own_bl
         self._bu_box[...] = ub
