@@ -40,7 +40,7 @@ from ..qp.result import QPResult
 from ..symbolic.barriers import Barrier
 from ..symbolic.lie import HOCBFRow, hocbf_row
 from ..symbolic.systems import ControlAffineSystem
-from . import checks
+from . import checks, qpstep
 from .batch import solve_batch
 from .clf import CLFInterval, CLFTerms, check_clfs
 from .disturbances import Estimated, check_model
@@ -49,6 +49,7 @@ from .result import FilterResult, Status
 from .rows import CompiledRows, nominal_exprs
 
 _F64 = np.dtype(np.float64)
+_EMPTY = np.zeros(0)  # an absent run-time argument of the compiled step (size 0: immutable)
 
 __all__ = ["FilterResult", "SafetyFilter", "Status"]
 
@@ -178,6 +179,9 @@ class SafetyFilter:
         self._w_runtime = self._rows.w_runtime
         self._float_path = self.solver == "interval"
         self._use_tape = self._rows.tape is not None
+        self._plain: qpstep.PlainStep | None = None
+        if isinstance(self._solver, qp.QPSolver) and self._use_tape and not self.clfs:
+            self._plain = qpstep.PlainStep(self._rows, self._solver.canon)
         self._fused = (
             self._float_path
             and not self._solver.soft
@@ -336,6 +340,22 @@ class SafetyFilter:
         result)``; result None means NOMINAL (u = k)."""
         rows = self._rows
         bounded = self.layout.has_bounds
+        if self._plain is not None:  # rows, decision and canonical fill in one compiled call
+            own_k = u_nominal is None and self._k_symbolic
+            kin = _EMPTY if own_k else np.array(self._nominal(xs, None, t, u_nominal))
+            wv = self._runtime_w(xs, t, w)
+            code = self._plain(
+                x if type(x) is np.ndarray and x.dtype is _F64 else np.array(xs),
+                kin,
+                _EMPTY if wv is None else wv,
+                _EMPTY if margin is None else margin,
+            )
+            if code == qpstep.NOMINAL:
+                return (rows.k.tolist() if own_k else kin.tolist()), None
+            if code != qpstep.OTHER:
+                kv = rows.k.copy() if own_k else kin
+                return kv.tolist(), self._qp(xs, kv, rows.A, self._plain.c, filled=True)
+            # OTHER: the general step below finds the reason (and raises it)
         if self._use_tape:  # the rows by the compiled tape, straight into the buffer
             xa = x if type(x) is np.ndarray and x.dtype is _F64 else np.array(xs)
             low = rows.run(xa, xs)
@@ -379,21 +399,38 @@ class SafetyFilter:
                 g = A @ kv + c
                 if min(g.tolist()) >= 0.0 and (not bounded or self._within_bounds(k)):
                     return k, None
-            try:
-                res = self._solver.solve(kv, A, c)
-            except SolverError as exc:
-                if self.on_infeasible != "status":
-                    raise
-                lo, hi = self.u_min, self.u_max
-                res = QPResult(
-                    np.minimum(np.maximum(kv, lo), hi),
-                    Status.FAILED,
-                    np.zeros(self.layout.na),
-                    (),
-                    0,
-                    0.0,
-                    str(exc),
-                )
+            return k, self._qp(xs, kv, A, c, filled=False)
+        self._check_status(xs, kv, A, c, res)
+        return k, res
+
+    def _qp(
+        self, xs: list[float], kv: np.ndarray, A: np.ndarray, c: np.ndarray, filled: bool
+    ) -> QPResult:
+        """The QP backend's verified answer (``filled``: the canonical form holds the step)."""
+        solver = cast(qp.QPSolver, self._solver)
+        try:
+            res = solver.solve_filled(kv, A, c) if filled else solver.solve(kv, A, c)
+        except SolverError as exc:
+            if self.on_infeasible != "status":
+                raise
+            lo, hi = self.u_min, self.u_max
+            res = QPResult(
+                np.minimum(np.maximum(kv, lo), hi),
+                Status.FAILED,
+                np.zeros(self.layout.na),
+                (),
+                0,
+                0.0,
+                str(exc),
+            )
+        if res.status.value > 2:
+            self._check_status(xs, kv, A, c, res)
+        return res
+
+    def _check_status(
+        self, xs: list[float], kv: np.ndarray, A: np.ndarray, c: np.ndarray, res: QPResult
+    ) -> None:
+        """Raise for INFEASIBLE / FAILED unless ``on_infeasible="status"``."""
         if res.status is Status.INFEASIBLE and self.on_infeasible == "raise":
             self._raise_infeasible(xs, kv, A[: self.nb], c[: self.nb], res)
         if res.status is Status.FAILED and self.on_infeasible == "raise":
@@ -401,7 +438,6 @@ class SafetyFilter:
                 f"no verified answer at x = {xs}: {res.reason}. Fix: try another solver "
                 "(cbfkit.solvers()), or pass on_infeasible='status' to get a FAILED result."
             )
-        return k, res
 
     def _raise_infeasible(
         self, xs: list[float], k: np.ndarray, A: np.ndarray, c: np.ndarray, res: QPResult
@@ -515,7 +551,14 @@ class SafetyFilter:
         # The fused one-input path (cbfkit.filter.fastpath): one generated call. A wrong shape
         # fails its unpacking or arithmetic; any doubt returns None and solve() decides. (The
         # keyword-only defaults are fast local names, not options.)
-        if u_nominal is None and w is None and margin is None and type(x) is _ndarray and t == 0.0:
+        if (
+            self._fused
+            and u_nominal is None
+            and w is None
+            and margin is None
+            and type(x) is _ndarray
+            and t == 0.0
+        ):
             try:
                 u = self._clip_fn(x.tolist(), self._clip_consts)  # type: ignore[attr-defined]
             except (ZeroDivisionError, OverflowError, ValueError, TypeError):

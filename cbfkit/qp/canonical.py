@@ -49,6 +49,7 @@ class Canonical:
         any_void_bad: Whether any row of ``void_bad`` is set.
         capped: Whether a row's right-hand side was capped at :data:`H_CAP` (``h_full`` keeps
             the uncapped values).
+        scalars: ``[s, capped]`` (the kernels read the scale from it).
         upper, lower: ``[ub; h]`` and ``[lb; -inf]``, stacked views of the same memory (for
             backends that take the box and the rows as one constraint vector).
     """
@@ -97,7 +98,7 @@ class Canonical:
         self.q, self.h, self.kb, self.n, self.cs = w["q"], w["h"], w["kb"], w["n"], w["cs"]
         self.G = w["G"].reshape(nr, nz)
         self.lb, self.ub, self.h_full = w["lb"], w["ub"], w["h_full"]
-        self._void, self._void_bad, self._scalars = w["void"], w["void_bad"], w["scalars"]
+        self._void, self._void_bad, self.scalars = w["void"], w["void_bad"], w["scalars"]
         self.lb[...] = -np.inf
         self.ub[...] = np.inf
         w["none"][...] = -np.inf
@@ -106,13 +107,13 @@ class Canonical:
         self.upper = self._work[at["ub"] : at["ub"] + nz + nr]
         self.lower = self._work[at["lb"] : at["lb"] + nz + nr]
         self.n[...] = 1.0
-        self._scalars[0] = 1.0
+        self.scalars[0] = 1.0
         self.any_void_bad = False
         self.capped = False
 
     @property
     def s(self) -> float:
-        return float(self._scalars[0])
+        return float(self.scalars[0])
 
     @property
     def void(self) -> np.ndarray:
@@ -137,7 +138,7 @@ class Canonical:
     def original(self, z: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``v = (u, a)`` in the rows' units from a canonical ``z``, shape (m + na,)."""
         v = np.empty(self.nz) if out is None else out
-        kernels.original(z, self.kb, self.cs, self.Dinv, self._scalars, self.whiten, v)
+        kernels.original(z, self.kb, self.cs, self.Dinv, self.scalars, self.whiten, v)
         return v
 
     def relax(self, viol: np.ndarray) -> None:

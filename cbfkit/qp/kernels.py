@@ -9,7 +9,8 @@ disk, so a process pays the compilation once per installation), the step's
   :mod:`cbfkit.qp.canonical`),
 - :func:`original`: a canonical answer back in the rows' units, and
 - :func:`certify_fast`: the exact polish of a candidate on its active set and the KKT check
-  (the certificate is documented in :mod:`cbfkit.qp.verify`),
+  (the certificate is documented in :mod:`cbfkit.qp.verify`), and :func:`certify_canonical`,
+  both in one call,
 
 cost less than the native solve. The rare steps whose candidate is not clean (degenerate
 active sets, a wrong set to repair, infeasibility) go on to the general iteration in numpy.
@@ -36,6 +37,7 @@ __all__ = [
     "NONFINITE",
     "NOT_CLEAN",
     "all_finite",
+    "certify_canonical",
     "certify_fast",
     "fill",
     "offsets",
@@ -436,6 +438,9 @@ def certify_fast(
         if r <= active_rtol * sc:
             W[nw] = i
             nw += 1
+    # the solve on that set starts from the projected nominal (auxiliary columns from 0), not
+    # from the candidate: the answer is then a function of the step and the set alone, the
+    # same whatever state the backend was in, with the correction's digits kept
     nf = 0
     F = np.empty(nv, dtype=np.int64)
     at = np.zeros(nv, dtype=np.int64)  # 1: at the lower bound, 2: at the upper bound
@@ -450,6 +455,7 @@ def certify_fast(
         else:
             F[nf] = j
             nf += 1
+            v[j] = min(max(k[j] if j < m else 0.0, lo[j]), hi[j])
     # whitened reduced Hessian (unit diagonal) and its Cholesky factor
     QF = np.empty((nf, nf))
     for a in range(nf):
@@ -577,3 +583,27 @@ def all_finite(z: np.ndarray) -> bool:
         if not math.isfinite(z[j]):
             return False
     return True
+
+
+@_jit
+def certify_canonical(
+    z: np.ndarray,
+    kb: np.ndarray,
+    cs: np.ndarray,
+    Dinv: np.ndarray,
+    scalars: np.ndarray,
+    whiten: bool,
+    k: np.ndarray,
+    A: np.ndarray,
+    c: np.ndarray,
+    kc: np.ndarray,
+    dims: np.ndarray,
+    v: np.ndarray,
+    act: np.ndarray,
+) -> int:
+    """:func:`original` then :func:`certify_fast`: a canonical answer ``z`` certified in the
+    rows' units in one call (the same return codes as :func:`certify_fast`)."""
+    v0 = np.empty(v.shape[0])
+    if not original(z, kb, cs, Dinv, scalars, whiten, v0):
+        return NONFINITE
+    return certify_fast(k, A, c, v0, kc, dims, v, act)

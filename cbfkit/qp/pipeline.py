@@ -40,7 +40,7 @@ from .backends import base
 from .canonical import Canonical
 from .problem import Layout
 from .result import QPResult, Status
-from .verify import FEAS_RTOL, KKT, Certified, row_scale
+from .verify import FEAS_RTOL, KKT, Certified, infeasibility_certified, row_scale
 
 __all__ = ["QPSolver"]
 
@@ -103,8 +103,13 @@ class QPSolver:
             SolverError: the backend raised (chained); the caller decides whether that becomes
                 a FAILED result.
         """
+        self.canon.fill(k, A, c)
+        return self.solve_filled(k, A, c)
+
+    def solve_filled(self, k: np.ndarray, A: np.ndarray, c: np.ndarray) -> QPResult:
+        """:meth:`solve` once the canonical form holds this step (a caller that filled it in
+        its own compiled step, :mod:`cbfkit.filter.qpstep`)."""
         cn = self.canon
-        cn.fill(k, A, c)
         t0 = time.perf_counter()
         log: list[str] = []
         iters = 0
@@ -113,7 +118,7 @@ class QPSolver:
             if self.time_limit is not None and self._over(t0):
                 return self._failed(k, None, t0, iters, self._budget_reason(t0))
             if outcome == base.SOLVED:
-                cert = self.kkt.certify(k, A, c, cn.original(z))  # type: ignore[arg-type]
+                cert = self.kkt.certify_z(k, A, c, z, cn)  # type: ignore[arg-type]
                 if cert is not None:
                     return self._result(cert, Status.FILTERED, iters, t0)
                 log.append(f"{self.name}: {raw!r}, not verified in the rows' units")
@@ -175,9 +180,12 @@ class QPSolver:
                 return self._result(cert2, Status.FILTERED, iters, t0)
         if worst > FEAS_RTOL or cn.any_void_bad:
             # an inexact phase 1 can stop short of the least violation: a claim of infeasibility
-            # stands only if the exact active-set iteration from the projected nominal finds no
-            # verified optimum either (cheap, and only on steps about to be called infeasible)
-            if not cn.any_void_bad:
+            # stands when the phase-1 violations, as multipliers, are a Farkas certificate in
+            # the rows' units; else only if the exact active-set iteration from the projected
+            # nominal finds no verified optimum either
+            y = viol / (cn.n * cn.n)  # phase 1's row multipliers, up to a positive factor
+            K = self.kkt
+            if not cn.any_void_bad and not infeasibility_certified(M, c, K.lo, K.hi, y):
                 alt = self.kkt.certify(k, A, c, self._start())
                 if alt is not None:
                     return self._result(alt, Status.FILTERED, iters, t0)

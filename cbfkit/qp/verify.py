@@ -26,12 +26,24 @@ cannot loosen the test of another row.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import kernels
 
-__all__ = ["ACTIVE_RTOL", "DUAL_RTOL", "FEAS_RTOL", "KKT", "Certified", "row_scale"]
+if TYPE_CHECKING:
+    from .canonical import Canonical
+
+__all__ = [
+    "ACTIVE_RTOL",
+    "DUAL_RTOL",
+    "FEAS_RTOL",
+    "KKT",
+    "Certified",
+    "infeasibility_certified",
+    "row_scale",
+]
 
 #: A row holds when its residual is >= -FEAS_RTOL times the size of its own terms.
 FEAS_RTOL = 1e-9
@@ -279,6 +291,33 @@ class KKT:
             return Certified(v, self._encode(act, Bl, Bu), it)
         return self._candidate(v_in, c)
 
+    def certify_z(
+        self, k: np.ndarray, A: np.ndarray, c: np.ndarray, z: np.ndarray, cn: Canonical
+    ) -> Certified | None:
+        """:meth:`certify` of a backend's canonical answer ``z`` (of ``cn``'s step), the
+        conversion to the rows' units and the common step in one compiled call."""
+        v = np.empty(self.nv)
+        count = kernels.certify_canonical(
+            z,
+            cn.kb,
+            cn.cs,
+            cn.Dinv,
+            cn.scalars,
+            cn.whiten,
+            k,
+            A,
+            c,
+            self._kc,
+            self._dims,
+            v,
+            self._act,
+        )
+        if count >= 0:
+            return Certified(v, tuple(self._act[:count].tolist()), 0)
+        if count == kernels.NONFINITE:
+            return None
+        return self.certify(k, A, c, cn.original(z))
+
     def _dual_tol(self, v: np.ndarray) -> float:
         """The multipliers' tolerance: DUAL_RTOL of the whitened gradient terms' size."""
         S = self.S
@@ -415,6 +454,30 @@ class KKT:
         if W:
             g -= M[Wa].T @ lam
         return v, lam, g, bool(nf)
+
+
+def infeasibility_certified(
+    M: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray, y: np.ndarray
+) -> bool:
+    """Whether ``y >= 0`` proves that no ``v`` in ``[lo, hi]`` satisfies ``M v + c >= 0``.
+
+    Farkas: if ``max over the box of y^T (M v + c) < 0``, some row is violated at every point
+    of the box. The maximum is ``y^T c + sum_j max(a_j lo_j, a_j hi_j)`` with ``a = M^T y``; an
+    entry of ``a`` within rounding of zero (``1e-12`` of ``|M|^T y``) counts as zero, and the
+    maximum must be below ``-FEAS_RTOL`` of the terms' size (the rows' own rounding), so a
+    step that is infeasible only to rounding is not certified.
+    """
+    if not (np.all(y >= 0.0) and np.any(y > 0.0)):
+        return False
+    a = M.T @ y
+    a = np.where(np.abs(a) <= 1e-12 * (np.abs(M).T @ y), 0.0, a)
+    with np.errstate(invalid="ignore"):
+        top = np.where(a > 0.0, a * hi, np.where(a < 0.0, a * lo, 0.0))
+    if not np.all(np.isfinite(top)):
+        return False  # the box is unbounded along the combination: no certificate
+    total = float(y @ c + top.sum())
+    size = float(y @ np.abs(c) + np.abs(top).sum())
+    return total < -FEAS_RTOL * size
 
 
 def _independent(A: np.ndarray) -> np.ndarray:

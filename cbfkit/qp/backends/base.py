@@ -310,9 +310,10 @@ class Backend:
         """One solve for a caller that verifies the answer itself (the filter's pipeline).
 
         The persistent solver is tried first and, when it does not report an optimum (or
-        returns no finite ``z`` of shape (nz,)), once more from a reset native state. Nothing
-        is certified and the reference solver is not called: the caller checks the answer in
-        its own units and decides what to do next.
+        returns no finite ``z`` of shape (nz,)), once more from a reset native state (which
+        also makes what follows independent of the warm state). Nothing is certified and the
+        reference solver is not called: the caller checks the answer in its own units and
+        decides what to do next.
 
         Returns:
             ``(z or None, y or None, outcome code, raw status, iterations, seconds)``; the
