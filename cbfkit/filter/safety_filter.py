@@ -36,6 +36,7 @@ from ..errors import (
     ParameterError,
     SolverError,
 )
+from ..qp.kernels import all_finite
 from ..qp.result import QPResult
 from ..symbolic.barriers import Barrier
 from ..symbolic.lie import HOCBFRow, hocbf_row
@@ -179,6 +180,7 @@ class SafetyFilter:
         self._w_runtime = self._rows.w_runtime
         self._float_path = self.solver == "interval"
         self._use_tape = self._rows.tape is not None
+        self._m_shape = (self.m,)
         self._plain: qpstep.PlainStep | None = None
         if isinstance(self._solver, qp.QPSolver) and self._use_tape and not self.clfs:
             self._plain = qpstep.PlainStep(self._rows, self._solver.canon)
@@ -342,7 +344,17 @@ class SafetyFilter:
         bounded = self.layout.has_bounds
         if self._plain is not None:  # rows, decision and canonical fill in one compiled call
             own_k = u_nominal is None and self._k_symbolic
-            kin = _EMPTY if own_k else np.array(self._nominal(xs, None, t, u_nominal))
+            if own_k:
+                kin = _EMPTY
+            elif (  # an override of the right kind needs no conversion, only a finite check
+                type(u_nominal) is np.ndarray
+                and u_nominal.dtype is _F64
+                and u_nominal.shape == self._m_shape
+                and all_finite(u_nominal)
+            ):
+                kin = u_nominal
+            else:
+                kin = np.array(self._nominal(xs, None, t, u_nominal))
             wv = self._runtime_w(xs, t, w)
             code = self._plain(
                 x if type(x) is np.ndarray and x.dtype is _F64 else np.array(xs),

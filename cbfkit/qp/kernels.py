@@ -351,6 +351,34 @@ def _cholesky(A: np.ndarray, n: int) -> bool:
 
 
 @_jit
+def _cholesky_skip(A: np.ndarray, n: int, keep: np.ndarray) -> None:
+    """Lower Cholesky factor of ``A[:n, :n]`` in place, skipping each pivot that depends on the
+    earlier ones (below 1e-10 of its diagonal entry): its row and column of the factor become
+    those of the identity and ``keep[j]`` is False. A system solved with it gives 0 for the
+    skipped unknowns when their right-hand side is 0 (the dependent rows' multipliers)."""
+    for j in range(n):
+        s = A[j, j]
+        for t in range(j):
+            s -= A[j, t] * A[j, t]
+        if not s > 1e-10 * abs(A[j, j]):
+            keep[j] = False
+            for t in range(j):
+                A[j, t] = 0.0
+            for i in range(j + 1, n):
+                A[i, j] = 0.0
+            A[j, j] = 1.0
+            continue
+        keep[j] = True
+        d = math.sqrt(s)
+        A[j, j] = d
+        for i in range(j + 1, n):
+            t2 = A[i, j]
+            for t in range(j):
+                t2 -= A[i, t] * A[j, t]
+            A[i, j] = t2 / d
+
+
+@_jit
 def _cho_solve(L: np.ndarray, n: int, b: np.ndarray) -> None:
     """Solve ``L L^T x = b`` in place (``L`` from :func:`_cholesky`)."""
     for i in range(n):
@@ -363,6 +391,84 @@ def _cho_solve(L: np.ndarray, n: int, b: np.ndarray) -> None:
         for j in range(i + 1, n):
             t -= L[j, i] * b[j]
         b[i] = t / L[i, i]
+
+
+@_jit
+def _solve_on_set(
+    M: np.ndarray,
+    S: np.ndarray,
+    c: np.ndarray,
+    F: np.ndarray,
+    nf: int,
+    W: np.ndarray,
+    nw: int,
+    QF: np.ndarray,
+    g0: np.ndarray,
+    start: np.ndarray,
+    v: np.ndarray,
+) -> np.ndarray:
+    """The KKT solve with rows ``W[:nw]`` as equalities, the free variables ``F[:nf]`` moved
+    from ``start`` (``QF``: the factor of the whitened reduced Hessian, ``g0`` the whitened
+    gradient at ``start``); writes ``v``, returns the rows' multipliers (0 for a row that
+    depends on the others)."""
+    nv = start.shape[0]
+    for j in range(nv):
+        v[j] = start[j]
+    d = np.empty(nf)
+    lam = np.zeros(nw)
+    if nw > 0:
+        # X = QF^-1 MW^T (nf, nw); K = MW X; lam = K^-1 (X^T g0 - r_W); d = X lam - QF^-1 g0
+        X = np.empty((nf, nw))
+        col = np.empty(nf)
+        for w in range(nw):
+            i = W[w]
+            for ia in range(nf):
+                col[ia] = M[i, F[ia]] * S[F[ia]]
+            _cho_solve(QF, nf, col)
+            for ia in range(nf):
+                X[ia, w] = col[ia]
+        K = np.empty((nw, nw))
+        rhs = np.empty(nw)
+        for w1 in range(nw):
+            i1 = W[w1]
+            for w2 in range(nw):
+                t = 0.0
+                for ia in range(nf):
+                    t += M[i1, F[ia]] * S[F[ia]] * X[ia, w2]
+                K[w1, w2] = t
+            t = 0.0
+            for ia in range(nf):
+                t += X[ia, w1] * g0[ia]
+            rw = c[i1]
+            for j in range(nv):
+                rw += M[i1, j] * start[j]
+            rhs[w1] = t - rw
+        keep = np.empty(nw, dtype=np.bool_)
+        _cholesky_skip(K, nw, keep)
+        for w in range(nw):
+            if not keep[w]:
+                rhs[w] = 0.0
+        _cho_solve(K, nw, rhs)
+        for w in range(nw):
+            lam[w] = rhs[w]
+        for ia in range(nf):
+            d[ia] = g0[ia]
+        _cho_solve(QF, nf, d)
+        for ia in range(nf):
+            t = -d[ia]
+            for w in range(nw):
+                t += X[ia, w] * lam[w]
+            d[ia] = t
+    else:
+        for ia in range(nf):
+            d[ia] = g0[ia]
+        _cho_solve(QF, nf, d)
+        for ia in range(nf):
+            d[ia] = -d[ia]
+    for ia in range(nf):
+        ja = F[ia]
+        v[ja] += S[ja] * d[ia]
+    return lam
 
 
 @_jit
@@ -458,122 +564,89 @@ def certify_fast(
             v[j] = min(max(k[j] if j < m else 0.0, lo[j]), hi[j])
     # whitened reduced Hessian (unit diagonal) and its Cholesky factor
     QF = np.empty((nf, nf))
-    for a in range(nf):
-        for b in range(nf):
-            QF[a, b] = S[F[a]] * Q[F[a], F[b]] * S[F[b]]
+    for ia in range(nf):
+        for ib in range(nf):
+            QF[ia, ib] = S[F[ia]] * Q[F[ia], F[ib]] * S[F[ib]]
     if not _cholesky(QF, nf):
         return NOT_CLEAN
     g0 = np.empty(nf)
-    for a in range(nf):
-        ja = F[a]
+    for ia in range(nf):
+        ja = F[ia]
         t = f[ja]
         for j in range(nv):
             t += Q[ja, j] * v[j]
-        g0[a] = t * S[ja]
-    d = np.empty(nf)
-    lam = np.zeros(nw)
-    if nw > 0:
-        # X = QF^-1 MW^T (nf, nw); K = MW X; lam = K^-1 (X^T g0 - r_W); d = X lam - QF^-1 g0
-        X = np.empty((nf, nw))
-        col = np.empty(nf)
+        g0[ia] = t * S[ja]
+    start = v.copy()
+    # the exact solve on W; a row with a negative multiplier at a degenerate point (more
+    # active rows than the point needs) is dropped and the solve repeated, at most nw times
+    for _rep in range(nw + 1):
+        lam = _solve_on_set(M, S, c, F, nf, W, nw, QF, g0, start, v)
+        for ia in range(nf):
+            ja = F[ia]
+            if not math.isfinite(v[ja]) or v[ja] < lo[ja] or v[ja] > hi[ja]:
+                return NOT_CLEAN
+        # feasibility in the rows' units, each row against its own terms
+        r = np.empty(nr)
+        sc = np.empty(nr)
+        for i in range(nr):
+            ri = c[i]
+            si = abs(c[i])
+            for j in range(nv):
+                t = M[i, j] * v[j]
+                ri += t
+                si += abs(t)
+            r[i] = ri
+            sc[i] = si
+            if ri / max(si, 1e-300) < -feas_rtol:
+                return NOT_CLEAN
+        # multipliers, in whitened gradient units
+        gs = 0.0
+        g = np.empty(nv)
+        for j in range(nv):
+            t = 0.0
+            for jl in range(nv):
+                t += Q[j, jl] * v[jl]
+            gs = max(gs, abs(S[j] * t), abs(S[j] * f[j]))
+            g[j] = t + f[j]
+        tol = dual_rtol * max(gs, 1e-300)
+        worst, wi = -tol, -1
         for w in range(nw):
             i = W[w]
-            for a in range(nf):
-                col[a] = M[i, F[a]] * S[F[a]]
-            _cho_solve(QF, nf, col)
-            for a in range(nf):
-                X[a, w] = col[a]
-        K = np.empty((nw, nw))
-        rhs = np.empty(nw)
-        for w1 in range(nw):
-            i1 = W[w1]
-            for w2 in range(nw):
-                t = 0.0
-                for a in range(nf):
-                    t += M[i1, F[a]] * S[F[a]] * X[a, w2]
-                K[w1, w2] = t
-            t = 0.0
-            for a in range(nf):
-                t += X[a, w1] * g0[a]
-            rw = c[i1]
+            nm = 0.0
             for j in range(nv):
-                rw += M[i1, j] * v[j]
-            rhs[w1] = t - rw
-        if not _cholesky(K, nw):
-            return NOT_CLEAN
-        _cho_solve(K, nw, rhs)
+                nm = max(nm, abs(M[i, j] * S[j]))
+            if lam[w] * nm < worst:
+                worst, wi = lam[w] * nm, w
+        if wi >= 0:
+            if nw == 1:
+                return NOT_CLEAN
+            for w in range(wi, nw - 1):
+                W[w] = W[w + 1]
+            nw -= 1
+            continue
         for w in range(nw):
-            lam[w] = rhs[w]
-        for a in range(nf):
-            d[a] = g0[a]
-        _cho_solve(QF, nf, d)
-        for a in range(nf):
-            t = -d[a]
-            for w in range(nw):
-                t += X[a, w] * lam[w]
-            d[a] = t
-    else:
-        for a in range(nf):
-            d[a] = g0[a]
-        _cho_solve(QF, nf, d)
-        for a in range(nf):
-            d[a] = -d[a]
-    for a in range(nf):
-        ja = F[a]
-        v[ja] += S[ja] * d[a]
-        if not math.isfinite(v[ja]) or v[ja] < lo[ja] or v[ja] > hi[ja]:
-            return NOT_CLEAN
-    # feasibility in the rows' units, each row against its own terms
-    r = np.empty(nr)
-    sc = np.empty(nr)
-    for i in range(nr):
-        ri = c[i]
-        si = abs(c[i])
+            i = W[w]
+            for j in range(nv):
+                g[j] -= M[i, j] * lam[w]
+            if r[i] - 1e-9 * sc[i] > 0.0:
+                return NOT_CLEAN  # an imposed row left its boundary: the solve was not exact
         for j in range(nv):
-            t = M[i, j] * v[j]
-            ri += t
-            si += abs(t)
-        r[i] = ri
-        sc[i] = si
-        if ri / max(si, 1e-300) < -feas_rtol:
-            return NOT_CLEAN
-    # multipliers, in whitened gradient units
-    gs = 0.0
-    g = np.empty(nv)
-    for j in range(nv):
-        t = 0.0
-        for jl in range(nv):
-            t += Q[j, jl] * v[jl]
-        gs = max(gs, abs(S[j] * t), abs(S[j] * f[j]))
-        g[j] = t + f[j]
-    tol = dual_rtol * max(gs, 1e-300)
-    for w in range(nw):
-        i = W[w]
-        nm = 0.0
-        for j in range(nv):
-            nm = max(nm, abs(M[i, j] * S[j]))
-        if lam[w] * nm < -tol:
-            return NOT_CLEAN
-        for j in range(nv):
-            g[j] -= M[i, j] * lam[w]
-        if r[i] - 1e-9 * sc[i] > 0.0:
-            return NOT_CLEAN  # an imposed row left its boundary: the solve was not exact
-    for j in range(nv):
-        gj = g[j] * S[j]
-        if at[j] == 1 and gj < -tol:
-            return NOT_CLEAN
-        if at[j] == 2 and -gj < -tol:
-            return NOT_CLEAN
-    count = 0
-    for w in range(nw):
-        act[count] = W[w]
-        count += 1
-    for side in range(1, 3):
-        for j in range(m):
-            if at[j] == side:
-                act[count] = nr + (side - 1) * m + j
-                count += 1
-    return count
+            gj = g[j] * S[j]
+            if at[j] == 1 and gj < -tol:
+                return NOT_CLEAN
+            if at[j] == 2 and -gj < -tol:
+                return NOT_CLEAN
+        count = 0
+        for w in range(nw):
+            act[count] = W[w]
+            count += 1
+        for side in range(1, 3):
+            for j in range(m):
+                if at[j] == side:
+                    act[count] = nr + (side - 1) * m + j
+                    count += 1
+        return count
+    return NOT_CLEAN
 
 
 @_jit
