@@ -406,20 +406,28 @@ def _solve_on_set(
     g0: np.ndarray,
     start: np.ndarray,
     v: np.ndarray,
+    scratch: np.ndarray,
+    keep: np.ndarray,
 ) -> np.ndarray:
     """The KKT solve with rows ``W[:nw]`` as equalities, the free variables ``F[:nf]`` moved
     from ``start`` (``QF``: the factor of the whitened reduced Hessian, ``g0`` the whitened
     gradient at ``start``); writes ``v``, returns the rows' multipliers (0 for a row that
-    depends on the others)."""
+    depends on the others), a view of ``scratch`` (``>= 2 nf + nw (nf + nw + 2)`` floats)."""
     nv = start.shape[0]
     for j in range(nv):
         v[j] = start[j]
-    d = np.empty(nf)
-    lam = np.zeros(nw)
+    o = 0
+    d = scratch[o : o + nf]
+    o += nf
+    lam = scratch[o : o + nw]
+    o += nw
+    lam[:] = 0.0
     if nw > 0:
         # X = QF^-1 MW^T (nf, nw); K = MW X; lam = K^-1 (X^T g0 - r_W); d = X lam - QF^-1 g0
-        X = np.empty((nf, nw))
-        col = np.empty(nf)
+        X = scratch[o : o + nf * nw].reshape((nf, nw))
+        o += nf * nw
+        col = scratch[o : o + nf]
+        o += nf
         for w in range(nw):
             i = W[w]
             for ia in range(nf):
@@ -427,8 +435,9 @@ def _solve_on_set(
             _cho_solve(QF, nf, col)
             for ia in range(nf):
                 X[ia, w] = col[ia]
-        K = np.empty((nw, nw))
-        rhs = np.empty(nw)
+        K = scratch[o : o + nw * nw].reshape((nw, nw))
+        o += nw * nw
+        rhs = scratch[o : o + nw]
         for w1 in range(nw):
             i1 = W[w1]
             for w2 in range(nw):
@@ -443,7 +452,6 @@ def _solve_on_set(
             for j in range(nv):
                 rw += M[i1, j] * start[j]
             rhs[w1] = t - rw
-        keep = np.empty(nw, dtype=np.bool_)
         _cholesky_skip(K, nw, keep)
         for w in range(nw):
             if not keep[w]:
@@ -514,14 +522,21 @@ def certify_fast(
     for j in range(nv):
         if not math.isfinite(v0[j]):
             return NONFINITE
+    # one float and one integer scratch for every array below (allocations cost more than
+    # the arithmetic at these sizes)
+    fs = np.empty(2 * nr * nv + nv * nv + nr * nr + 8 * nv + 6 * nr + 8)
+    ins = np.empty(2 * nr + 2 * nv, dtype=np.int64)
+    fo = 0
     # M = [A E]; f = (-2 P k, cost)
-    M = np.empty((nr, nv))
+    M = fs[fo : fo + nr * nv].reshape((nr, nv))
+    fo += nr * nv
     for i in range(nr):
         for j in range(m):
             M[i, j] = A[i, j]
         for jj in range(na):
             M[i, m + jj] = E[i, jj]
-    f = np.empty(nv)
+    f = fs[fo : fo + nv]
+    fo += nv
     for j in range(m):
         t = 0.0
         for jl in range(m):
@@ -533,7 +548,7 @@ def certify_fast(
     for j in range(nv):
         v[j] = min(max(v0[j], lo[j]), hi[j])
     nw = 0
-    W = np.empty(nr, dtype=np.int64)
+    W = ins[0:nr]
     for i in range(nr):
         r = c[i]
         sc = abs(c[i])
@@ -548,8 +563,10 @@ def certify_fast(
     # from the candidate: the answer is then a function of the step and the set alone, the
     # same whatever state the backend was in, with the correction's digits kept
     nf = 0
-    F = np.empty(nv, dtype=np.int64)
-    at = np.zeros(nv, dtype=np.int64)  # 1: at the lower bound, 2: at the upper bound
+    F = ins[nr : nr + nv]
+    at = ins[nr + nv : nr + 2 * nv]  # 1: at the lower bound, 2: at the upper bound
+    at[:] = 0
+    keep = ins[nr + 2 * nv : 2 * nr + 2 * nv].view(np.bool_)
     for j in range(nv):
         vs = max(active_rtol * abs(v[j]), 1e-300)
         if v[j] - lo[j] <= vs:
@@ -563,31 +580,40 @@ def certify_fast(
             nf += 1
             v[j] = min(max(k[j] if j < m else 0.0, lo[j]), hi[j])
     # whitened reduced Hessian (unit diagonal) and its Cholesky factor
-    QF = np.empty((nf, nf))
+    QF = fs[fo : fo + nf * nf].reshape((nf, nf))
+    fo += nf * nf
     for ia in range(nf):
         for ib in range(nf):
             QF[ia, ib] = S[F[ia]] * Q[F[ia], F[ib]] * S[F[ib]]
     if not _cholesky(QF, nf):
         return NOT_CLEAN
-    g0 = np.empty(nf)
+    g0 = fs[fo : fo + nf]
+    fo += nf
     for ia in range(nf):
         ja = F[ia]
         t = f[ja]
         for j in range(nv):
             t += Q[ja, j] * v[j]
         g0[ia] = t * S[ja]
-    start = v.copy()
+    start = fs[fo : fo + nv]
+    fo += nv
+    start[:] = v
+    r = fs[fo : fo + nr]
+    fo += nr
+    sc = fs[fo : fo + nr]
+    fo += nr
+    g = fs[fo : fo + nv]
+    fo += nv
+    scratch = fs[fo:]
     # the exact solve on W; a row with a negative multiplier at a degenerate point (more
     # active rows than the point needs) is dropped and the solve repeated, at most nw times
     for _rep in range(nw + 1):
-        lam = _solve_on_set(M, S, c, F, nf, W, nw, QF, g0, start, v)
+        lam = _solve_on_set(M, S, c, F, nf, W, nw, QF, g0, start, v, scratch, keep)
         for ia in range(nf):
             ja = F[ia]
             if not math.isfinite(v[ja]) or v[ja] < lo[ja] or v[ja] > hi[ja]:
                 return NOT_CLEAN
         # feasibility in the rows' units, each row against its own terms
-        r = np.empty(nr)
-        sc = np.empty(nr)
         for i in range(nr):
             ri = c[i]
             si = abs(c[i])
@@ -601,7 +627,6 @@ def certify_fast(
                 return NOT_CLEAN
         # multipliers, in whitened gradient units
         gs = 0.0
-        g = np.empty(nv)
         for j in range(nv):
             t = 0.0
             for jl in range(nv):
