@@ -101,7 +101,10 @@ class PlainStep:
 
     Attributes:
         c: The rows' offsets of the last step (``c + Le w - margin``), shape (nb,).
+        NOMINAL, FILLED, FILLED_CAPPED, OTHER: The outcomes (the module's constants).
     """
+
+    NOMINAL, FILLED, FILLED_CAPPED, OTHER = NOMINAL, FILLED, FILLED_CAPPED, OTHER
 
     def __init__(self, rows: CompiledRows, canon: Canonical) -> None:
         if rows.tape is None or canon.nr != rows.nb:

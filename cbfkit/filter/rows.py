@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import sympy as sp
 
-from .. import codegen, tape
+from .. import codegen
 from ..errors import DimensionError
 from ..symbolic._sym import as_expr
 from ..symbolic.lie import HOCBFRow
@@ -143,13 +143,16 @@ class CompiledRows:
         k_idx = range(k0)
         self.k_in_vals = [pos[i] for i in k_idx] if k0 and all(i in pos for i in k_idx) else None
         self.consts: Any = None
-        self.tape: tape.Tape | None = None
+        self.tape: Any = None  # a cbfkit.tape.Tape
         if use_tape:
             self._tape_setup(system.n)
         self.prepare([system.params[s] for s in self.param_syms])
 
     def _tape_setup(self, n: int) -> None:
         """The generated function as a tape (:mod:`cbfkit.tape`), when it translates."""
+        from .. import tape  # numba is imported with the first tape, not with cbfkit
+
+        self._tape_run = tape.run
         try:
             tp = tape.translate(self.fn.__cbfkit_source__)
         except tape.TapeError:
@@ -206,7 +209,7 @@ class CompiledRows:
             DimensionError: an output is not finite (the Python function, re-run, names why).
         """
         tp = self.tape
-        low = tape.run(
+        low = self._tape_run(
             tp.ops,  # type: ignore[union-attr]
             self._regs,
             x,

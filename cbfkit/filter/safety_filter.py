@@ -36,12 +36,11 @@ from ..errors import (
     ParameterError,
     SolverError,
 )
-from ..qp.kernels import all_finite
 from ..qp.result import QPResult
 from ..symbolic.barriers import Barrier
 from ..symbolic.lie import HOCBFRow, hocbf_row
 from ..symbolic.systems import ControlAffineSystem
-from . import checks, qpstep
+from . import checks
 from .batch import solve_batch
 from .clf import CLFInterval, CLFTerms, check_clfs
 from .disturbances import Estimated, check_model
@@ -181,9 +180,13 @@ class SafetyFilter:
         self._float_path = self.solver == "interval"
         self._use_tape = self._rows.tape is not None
         self._m_shape = (self.m,)
-        self._plain: qpstep.PlainStep | None = None
+        self._plain: Any = None  # a cbfkit.filter.qpstep.PlainStep
         if isinstance(self._solver, qp.QPSolver) and self._use_tape and not self.clfs:
+            from ..qp.kernels import all_finite
+            from . import qpstep
+
             self._plain = qpstep.PlainStep(self._rows, self._solver.canon)
+            self._all_finite = all_finite
         self._fused = (
             self._float_path
             and not self._solver.soft
@@ -350,7 +353,7 @@ class SafetyFilter:
                 type(u_nominal) is np.ndarray
                 and u_nominal.dtype is _F64
                 and u_nominal.shape == self._m_shape
-                and all_finite(u_nominal)
+                and self._all_finite(u_nominal)
             ):
                 kin = u_nominal
             else:
@@ -362,9 +365,9 @@ class SafetyFilter:
                 _EMPTY if wv is None else wv,
                 _EMPTY if margin is None else margin,
             )
-            if code == qpstep.NOMINAL:
+            if code == self._plain.NOMINAL:
                 return (rows.k.tolist() if own_k else kin.tolist()), None
-            if code != qpstep.OTHER:
+            if code != self._plain.OTHER:
                 kv = rows.k.copy() if own_k else kin
                 return kv.tolist(), self._qp(xs, kv, rows.A, self._plain.c, filled=True)
             # OTHER: the general step below finds the reason (and raises it)

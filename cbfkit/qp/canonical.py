@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import kernels
 from .problem import Layout
 
 __all__ = ["H_CAP", "Canonical"]
@@ -55,6 +54,9 @@ class Canonical:
     """
 
     def __init__(self, layout: Layout) -> None:
+        from . import kernels  # numba is imported with the first QP filter, not with cbfkit
+
+        self._kernels = kernels
         self.layout = L = layout
         m, na, nr = L.m, L.na, L.nr
         self.m, self.na, self.nr, self.nz = m, na, nr, m + na
@@ -125,7 +127,7 @@ class Canonical:
 
     def fill(self, k: np.ndarray, A: np.ndarray, c: np.ndarray) -> None:
         """Fill the canonical data for the step ``(k, A, c)`` (all finite, float64)."""
-        flags = kernels.fill(k, A, c, self._cf, self._dims, H_CAP, self._work)
+        flags = self._kernels.fill(k, A, c, self._cf, self._dims, H_CAP, self._work)
         self.any_void_bad = bool(flags & 1)
         self.capped = bool(flags & 2)
 
@@ -138,7 +140,7 @@ class Canonical:
     def original(self, z: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``v = (u, a)`` in the rows' units from a canonical ``z``, shape (m + na,)."""
         v = np.empty(self.nz) if out is None else out
-        kernels.original(z, self.kb, self.cs, self.Dinv, self.scalars, self.whiten, v)
+        self._kernels.original(z, self.kb, self.cs, self.Dinv, self.scalars, self.whiten, v)
         return v
 
     def relax(self, viol: np.ndarray) -> None:

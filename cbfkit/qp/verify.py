@@ -30,8 +30,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import kernels
-
 if TYPE_CHECKING:
     from .canonical import Canonical
 
@@ -98,6 +96,9 @@ class KKT:
         cost: np.ndarray,
         lower: np.ndarray,
     ) -> None:
+        from . import kernels  # numba is imported with the first QP filter, not with cbfkit
+
+        self._kernels = kernels
         m, na = P.shape[0], weight.shape[0]
         self.m, self.na, self.nv, self.nr = m, na, m + na, E.shape[0]
         nv = self.nv
@@ -158,10 +159,10 @@ class KKT:
         # the common step, compiled: one exact solve on the candidate's active set and the
         # KKT check; anything not clean goes on to the general iteration below
         v = np.empty(self.nv)
-        count = kernels.certify_fast(k, A, c, v0, self._kc, self._dims, v, self._act)
+        count = self._kernels.certify_fast(k, A, c, v0, self._kc, self._dims, v, self._act)
         if count >= 0:
             return Certified(v, tuple(self._act[:count].tolist()), 0)
-        if count == kernels.NONFINITE:
+        if count == self._kernels.NONFINITE:
             return None
         M, f, lo, hi = self.M, self.f, self.lo, self.hi
         M[:, :m] = A
@@ -297,7 +298,7 @@ class KKT:
         """:meth:`certify` of a backend's canonical answer ``z`` (of ``cn``'s step), the
         conversion to the rows' units and the common step in one compiled call."""
         v = np.empty(self.nv)
-        count = kernels.certify_canonical(
+        count = self._kernels.certify_canonical(
             z,
             cn.kb,
             cn.cs,
@@ -314,7 +315,7 @@ class KKT:
         )
         if count >= 0:
             return Certified(v, tuple(self._act[:count].tolist()), 0)
-        if count == kernels.NONFINITE:
+        if count == self._kernels.NONFINITE:
             return None
         return self.certify(k, A, c, cn.original(z))
 

@@ -53,7 +53,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfkit.errors import CBFKitWarning, DimensionError, SolverError
-from cbfkit.qp.kernels import all_finite
 
 FloatArray = NDArray[np.float64]
 
@@ -164,6 +163,9 @@ class Backend:
         self.nc = nc
         self.tol = tol
         self.fallback = fallback
+        from cbfkit.qp.kernels import all_finite  # numba: imported with the first backend
+
+        self._all_finite = all_finite
         self.native: Any = None
         self._bound: tuple[FloatArray, ...] | None = None
         self._warned = False
@@ -346,7 +348,7 @@ class Backend:
             try:
                 if type(z) is not np.ndarray or z.dtype is not _F64:
                     z = np.asarray(z, dtype=np.float64)
-                ok = z.shape == self._s1 and all_finite(z)
+                ok = z.shape == self._s1 and self._all_finite(z)
             except (TypeError, ValueError):
                 ok = False
             if not ok:
