@@ -1219,17 +1219,18 @@ def test_constructor_argument_errors():
 # --- parameters ------------------------------------------------------------------------------
 
 
-def test_params_override_and_update_change_rows_without_rederiving(bolt_symbols, bolt_plant):
+@pytest.mark.parametrize("solver", ["interval", "daqp"])  # daqp: the rows on the tape
+def test_params_override_and_update_change_rows_without_rederiving(
+    bolt_symbols, bolt_plant, solver
+):
     *_, (_, _, _, m2, k2, _) = bolt_symbols
     new = {m2: 4e3, k2: 400e3}
     rebuilt_plant = make_bolt_plant(bolt_symbols, {**BOLT, "m2": 4e3, "k2": 400e3})
-    reference = bolt_filter(rebuilt_plant, bolt_symbols, solver="interval")
-    overridden = bolt_filter(bolt_plant, bolt_symbols, solver="interval", params=new)
-    by_name = bolt_filter(
-        bolt_plant, bolt_symbols, solver="interval", params={"m2": 4e3, "k2": 400e3}
-    )
-    updated = bolt_filter(bolt_plant, bolt_symbols, solver="interval")
-    default = bolt_filter(bolt_plant, bolt_symbols, solver="interval")
+    reference = bolt_filter(rebuilt_plant, bolt_symbols, solver=solver)
+    overridden = bolt_filter(bolt_plant, bolt_symbols, solver=solver, params=new)
+    by_name = bolt_filter(bolt_plant, bolt_symbols, solver=solver, params={"m2": 4e3, "k2": 400e3})
+    updated = bolt_filter(bolt_plant, bolt_symbols, solver=solver)
+    default = bolt_filter(bolt_plant, bolt_symbols, solver=solver)
     rows_before, fn_before = updated.rows, updated._rows.fn
     updated.update_params(new)
     assert updated.rows is rows_before and updated._rows.fn is fn_before  # nothing re-derived
