@@ -206,8 +206,9 @@ def interval_least_violating(
         if viol:
             cands.append(min(max(sum(viol) / len(viol), left), right))
     best = min(violation(min(max(u, lb), ub)) for u in cands)
-    # every minimiser of the convex violation; keep the one nearest k
-    tol = 1e-12 * (1.0 + best)
+    # every minimiser of the convex violation; keep the one nearest k (ties relative to the
+    # least violation itself: a tiny contradiction must not let a worse endpoint pass)
+    tol = 1e-9 * best
     near = [min(max(u, lb), ub) for u in cands if violation(min(max(u, lb), ub)) <= best + tol]
     lo_m, hi_m = min(near), max(near)
     return min(max(k, lo_m), hi_m)
@@ -281,6 +282,15 @@ def closed_form(
         return None
     lam = 2.0 * r / apa
     if lam <= rho:
-        return k + (r / apa) * pa, 0.0
+        u = k + (r / apa) * pa
+        # the step from a huge nominal rounds at |k| eps: the row (active at the optimum) has
+        # a residual at u far smaller than the step, which gives the rest of the projection
+        # (the row is linear: once or twice suffices)
+        for _ in range(2):
+            r2 = -(float(a @ u) + c)
+            if r2 == 0.0:
+                break
+            u = u + (r2 / apa) * pa
+        return u, 0.0
     u = k + (rho / 2.0) * pa
     return u, r - rho * apa / 2.0

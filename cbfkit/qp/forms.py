@@ -203,5 +203,9 @@ class ClosedFormSolver(_Exact):
         apa = np.einsum("iN,iN->N", A, PA)
         with np.errstate(divide="ignore", invalid="ignore"):
             step = np.where((r > 0) & (apa > 0), r / apa, 0.0)
+            U = K + step * PA
+            for _ in range(2):  # the refinement of exact.closed_form, on the active rows
+                r2 = -(np.einsum("iN,iN->N", A, U) + C)
+                U += np.where(step > 0, r2 / apa, 0.0) * PA
         feasible = (r <= 0) | (apa > 0)
-        return K + step * PA, feasible
+        return U, feasible
