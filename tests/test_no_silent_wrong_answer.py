@@ -15,6 +15,7 @@ import warnings
 import numpy as np
 import pytest
 import sympy as sp
+from conftest import is_tested_backend
 from qp_cases import (
     OK,
     alarm,
@@ -31,9 +32,15 @@ import cbfkit
 from cbfkit import Status
 
 INF = math.inf
-QP_BACKENDS = tuple(s for s in cbfkit.solvers() if s not in ("closed_form", "interval"))
+# generic backends outside conftest.TESTED_GENERIC only with CBFKIT_TEST_GENERIC=all (slow ones,
+# e.g. the JAX-based qpax, would make the suite take many minutes wherever they are installed)
+QP_BACKENDS = tuple(
+    s for s in cbfkit.solvers() if s not in ("closed_form", "interval") and is_tested_backend(s)
+)
 NATIVE = tuple(s for s in ("daqp", "osqp", "clarabel", "proxqp", "piqp") if s in cbfkit.solvers())
-ALL = tuple(cbfkit.solvers())
+ALL = tuple(
+    s for s in cbfkit.solvers() if s in ("auto", "closed_form", "interval") or is_tested_backend(s)
+)
 
 
 @pytest.fixture(autouse=True)
