@@ -32,6 +32,7 @@ import scipy.linalg
 
 from ..errors import DimensionError, ParameterError
 from .disturbance_models import GaussMarkov, Oscillator, RandomWalk
+from .floats import Kernel
 from .linear import LinearModel, discretise
 
 __all__ = ["KalmanFilter"]
@@ -126,6 +127,10 @@ class KalmanFilter:
                 )
             self._z[..., : self.n] = x0
         self._u = np.zeros((*lead, self.m))
+        # the float path's copy of z and u (correct_floats / predict_floats): while set, it is
+        # the estimate, and the arrays are refreshed from it before any array method
+        self._zl: Any = None
+        self._ul: Any = None
         if self.steady_state:
             self._P = self._P_pred
             if P0 is not None:
@@ -221,6 +226,43 @@ class KalmanFilter:
             self._cov_corr = self._T @ self._P_corr @ self._T.T
             self._cov_pred.flags.writeable = False
             self._cov_corr.flags.writeable = False
+            if self.batch is None:
+                self._float_kernels(Ad, Bd[:, :m], K)
+
+    def _float_kernels(self, Ad: np.ndarray, Bd: np.ndarray, K: np.ndarray) -> None:
+        """The steady-state step on plain floats (:mod:`cbfkit.estimation.floats`): the same
+        operations as :meth:`correct` and :meth:`predict`, row by row."""
+        nz, ny, m = self.nz, self.ny, self.m
+        z = [f"z{i}" for i in range(nz)]
+        y = [f"y{i}" for i in range(ny)]
+        u = [f"u{i}" for i in range(m)]
+        unpack = [f"{', '.join(z)}, = z", f"{', '.join(u)}, = u"]
+        kc = Kernel("kalman_correct", ["z", "y", "u"])
+        kc.lines += [*unpack, f"{', '.join(y)}, = y"]
+        for i in range(ny):
+            r = f"y{i} - {kc.dot(self._Cz[i], z)}"
+            if self._has_D:
+                r = f"({r}) - {kc.dot(self.model.D[i], u)}"
+            if self._has_cy:
+                r = f"({r}) - {kc.const(self._cy[i])}"
+            kc.lines.append(f"r{i} = {r}")
+        r_names = [f"r{i}" for i in range(ny)]
+        kc.lines += [f"c{j} = z{j} + {kc.dot(K[j], r_names)}" for j in range(nz)]
+        c = [f"c{j}" for j in range(nz)]
+        w = [kc.dot(self._Hw[j], c[self.n :]) for j in range(self.q)]
+        kc.lines.append(f"return ({', '.join(c)},), ({''.join(v + ', ' for v in w)})")
+        self._correct_fn = kc.build()
+        kp = Kernel("kalman_predict", ["z", "u"])
+        kp.lines += unpack
+        for j in range(nz):
+            e = kp.dot(Ad[j], z)
+            if np.any(Bd[j]):
+                e = f"{e} + {kp.dot(Bd[j], u)}"
+            if self._has_bd:
+                e = f"({e}) + {kp.const(self._bd[j])}"
+            kp.lines.append(f"p{j} = {e}")
+        kp.lines.append(f"return ({''.join(f'p{j}, ' for j in range(nz))})")
+        self._predict_fn = kp.build()
 
     def set_model(self, model: LinearModel) -> None:
         """Replace the plant model (same sizes), keeping the current estimate; the steady-state
@@ -236,11 +278,22 @@ class KalmanFilter:
 
     # --- the two steps ---------------------------------------------------------------------
 
+    def _arrays(self) -> None:
+        """Hand the estimate back from the float path to the arrays."""
+        if self._zl is not None:
+            self._z = np.array(self._zl, dtype=float)
+            self._u = np.array(self._ul, dtype=float)
+            self._zl = self._ul = None
+
     def predict(self, u: Any) -> None:
         """Move the estimate to the next sample under the input ``u`` held over the period."""
         uv = np.asarray(u, dtype=float)
         if uv.shape != self._u.shape:
             raise DimensionError(f"u must have shape {self._u.shape}; got {uv.shape}.")
+        if self.steady_state and self.batch is None:  # one arithmetic: the float kernels
+            self.predict_floats(uv.tolist())
+            return
+        self._arrays()
         self._u = uv
         z = self._z @ self._AdT
         z += uv @ self._BdT
@@ -260,6 +313,10 @@ class KalmanFilter:
         want = (*self._z.shape[:-1], self.ny)
         if yv.shape != want:
             raise DimensionError(f"y must have shape {want}; got {yv.shape}.")
+        if self.steady_state and self.batch is None:  # one arithmetic: the float kernels
+            self.correct_floats(yv.tolist())
+            return
+        self._arrays()
         r = yv - self._z @ self._CzT
         if self._has_D:
             r -= self._u @ self._DT
@@ -281,21 +338,58 @@ class KalmanFilter:
             self.gain = K
         self._corrected = True
 
+    # --- the two steps on plain floats (one copy, e.g. in cbfkit.simulate) -------------------
+
+    def correct_floats(self, y: Sequence[float]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """:meth:`correct` on ny plain floats; returns ``(x_hat, w_hat)`` as tuples of floats.
+
+        With the steady-state gain and no batch it runs generated straight-line code (the same
+        operations as :meth:`correct`, summed row by row; :mod:`cbfkit.estimation.floats`),
+        else :meth:`correct` itself. The caller checks ``y`` (ny finite numbers).
+        """
+        if not self.steady_state or self.batch is not None:
+            self.correct(np.asarray(y, dtype=float))
+            return tuple(self.x_hat.tolist()), tuple(self.w_hat.tolist())
+        if self._zl is None:
+            self._zl, self._ul = self._z.tolist(), self._u.tolist()
+        z, w = self._correct_fn(self._zl, y, self._ul)
+        self._zl = z
+        self._P = self._P_corr
+        self._corrected = True
+        return z[: self.n], w
+
+    def predict_floats(self, u: Sequence[float]) -> None:
+        """:meth:`predict` under m plain floats (see :meth:`correct_floats`)."""
+        if not self.steady_state or self.batch is not None:
+            self.predict(np.asarray(u, dtype=float))
+            return
+        if self._zl is None:
+            self._zl, self._ul = self._z.tolist(), self._u.tolist()
+        if len(u) != self.m:
+            raise DimensionError(f"u must have {self.m} entries; got {list(u)}.")
+        self._zl = self._predict_fn(self._zl, u)
+        self._ul = list(u)
+        self._P = self._P_pred
+        self._corrected = False
+
     # --- estimates -------------------------------------------------------------------------
 
     @property
     def x_hat(self) -> np.ndarray:
         """State estimate, shape (n,) (or (batch, n))."""
+        self._arrays()
         return self._z[..., : self.n].copy()
 
     @property
     def w_hat(self) -> np.ndarray:
         """Disturbance estimate, shape (q,) (or (batch, q))."""
+        self._arrays()
         return self._z[..., self.n :] @ self._Hw.T
 
     @property
     def z(self) -> np.ndarray:
         """The full augmented estimate ``[x; xi]``, shape (nz,) (or (batch, nz))."""
+        self._arrays()
         return self._z.copy()
 
     @property

@@ -62,6 +62,11 @@ class RobustMargin:
         kappa: Number of standard deviations [-] (>= 0; 0 turns the margin off).
         floor: A margin added to every row regardless of the covariance, shape (nb,) or one
             number, in each row's units (>= 0).
+        uncertain: Parameters (symbols or names) whose value is itself uncertain (e.g. an
+            adapted stiffness): their standard deviations, set at run time by
+            :meth:`set_parameter_std`, add ``(d r_i / d theta_j)^2 sigma_j^2`` to each row's
+            variance (independent of the state error), so the row is also kept under a
+            parameter error of ``kappa`` standard deviations (to first order).
 
     Use :meth:`for_filter` to take the system, barriers and parameters of a
     :class:`~cbfkit.SafetyFilter`; pass the result of :meth:`__call__` as the filter's
@@ -74,6 +79,7 @@ class RobustMargin:
         barriers: Sequence[Barrier],
         kappa: float = 2.0,
         floor: Any = 0.0,
+        uncertain: Sequence[Any] = (),
     ) -> None:
         k = float(kappa)
         if not (k >= 0.0 and math.isfinite(k)):
@@ -89,15 +95,19 @@ class RobustMargin:
         if not np.all(np.isfinite(fl) & (fl >= 0.0)):
             raise ParameterError(f"floor must be finite and >= 0; got {floor!r}.")
         self.floor = fl
+        self._floor = fl.tolist()
         xs, us, ws = list(system.states), list(system.inputs), list(system.disturbances)
         self.n, self.q = len(xs), len(ws)
+        self.uncertain = tuple(_parameter(system, p) for p in uncertain)
         grads: list[sp.Expr] = []
+        pgrads: list[sp.Expr] = []
         for b in self.barriers:
             row = hocbf_row(system, b)
             r = row.Lf_psi + row.alpha_psi
             r += sum((row.Lg_psi[j] * us[j] for j in range(len(us))), sp.Integer(0))
             r += sum((row.Le_psi[j] * ws[j] for j in range(len(ws))), sp.Integer(0))
             grads += [sp.diff(r, v) for v in xs + ws]
+            pgrads += [sp.diff(r, v) for v in self.uncertain]
         varying = set(xs) | set(us) | set(ws)
         #: True when every gradient depends on the parameters only (a linear row)
         self.constant = not any(g.free_symbols & varying for g in grads)
@@ -105,20 +115,56 @@ class RobustMargin:
         self._fn = codegen.compile_scalar(
             grads, [xs, us, ws, self._params], name="row_gradients", constant=3
         )
+        self._pfn: Any = (
+            codegen.compile_scalar(
+                pgrads, [xs, us, ws, self._params], name="row_parameter_gradients", constant=3
+            )
+            if self.uncertain
+            else None
+        )
+        #: standard deviation of each uncertain parameter [its unit] (0 until set)
+        self.parameter_std = [0.0] * len(self.uncertain)
         self.update_params({})
 
+    def set_parameter_std(self, std: Mapping[Any, float]) -> None:
+        """The standard deviations of uncertain parameters (symbols or names) [their units].
+
+        Raises:
+            ParameterError: a parameter not declared ``uncertain``, or a negative or non-finite
+                value.
+        """
+        for key, value in std.items():
+            sym = _parameter(self.system, key)
+            if sym not in self.uncertain:
+                raise ParameterError(
+                    f"{key!r} is not an uncertain parameter of this margin (declared: "
+                    f"{[str(p) for p in self.uncertain]}). Fix: pass it in uncertain=."
+                )
+            v = float(value)
+            if not (v >= 0.0 and math.isfinite(v)):
+                raise ParameterError(
+                    f"the standard deviation of {key} must be finite and >= 0; got {value!r}."
+                )
+            self.parameter_std[self.uncertain.index(sym)] = v
+
     @classmethod
-    def for_filter(cls, flt: Any, kappa: float = 2.0, floor: Any = 0.0) -> RobustMargin:
+    def for_filter(
+        cls, flt: Any, kappa: float = 2.0, floor: Any = 0.0, uncertain: Sequence[Any] = ()
+    ) -> RobustMargin:
         """The margin of a :class:`~cbfkit.SafetyFilter` (its system, barriers and parameters)."""
-        return cls(flt.system, flt.barriers, kappa, floor)
+        return cls(flt.system, flt.barriers, kappa, floor, uncertain)
 
     def update_params(self, params: Mapping[Any, float]) -> None:
         """New parameter values (nothing re-derived), e.g. with the filter's ``update_params``."""
         if params:
             self.system = self.system.with_params(params)
-        self._consts = self._fn.prepare([self.system.params[s] for s in self._params])
+        values = [self.system.params[s] for s in self._params]
+        self._consts = self._fn.prepare(values)
+        self._consts_p = self._pfn.prepare(values) if self._pfn is not None else None
         self._G: np.ndarray | None = None
         self._last: tuple[Any, np.ndarray] | None = None
+        self._last_floats: tuple[float, ...] = ()
+        self._state_var: tuple[Any, list[float]] | None = None
         if self.constant:
             zeros = ([0.0] * self.n, [0.0] * len(self.system.inputs), [0.0] * self.q)
             self._G = self._gradients(*zeros)
@@ -142,7 +188,15 @@ class RobustMargin:
             )
         G = self._G if self._G is not None else self._gradients(x, u, w)
         var = np.einsum("ij,jk,ik->i", G, S, G)
+        if any(self.parameter_std):
+            var = var + self._parameter_variance(x, u, w)
         return np.sqrt(np.maximum(var, 0.0))
+
+    def _parameter_variance(self, x: Any, u: Any, w: Any) -> np.ndarray:
+        """``sum_j (d r_i / d theta_j)^2 sigma_j^2`` per row."""
+        v = self._pfn(list(x), list(u), list(w), self._consts_p)
+        Gp = np.array(v, dtype=float).reshape(self.nb, len(self.uncertain))
+        return np.square(Gp * np.asarray(self.parameter_std)).sum(axis=1)
 
     def __call__(self, x: Any, u: Any, w: Any, covariance: Any) -> np.ndarray:
         """The margin ``floor + kappa * std``, shape (nb,), for the filter's ``margin=``.
@@ -151,15 +205,61 @@ class RobustMargin:
         steady-state Kalman filter returns one read-only array), the previous margin is reused.
         """
         last = self._last
-        if last is not None and last[0] is covariance:
+        uncertain = any(self.parameter_std)
+        if last is not None and last[0] is covariance and not uncertain:
             return last[1]
         out = self.floor + self.kappa * self.std(x, u, w, covariance)
-        if self._G is not None and isinstance(covariance, np.ndarray):
+        if self._G is not None and isinstance(covariance, np.ndarray) and not uncertain:
             if not covariance.flags.writeable:
                 out.flags.writeable = False
                 self._last = (covariance, out)
+                self._last_floats = tuple(out.tolist())
         return out
+
+    def floats(self, x: Any, u: Any, w: Any, covariance: Any) -> tuple[float, ...]:
+        """:meth:`__call__` on sequences of plain floats, as a tuple (the float path of
+        :func:`cbfkit.simulate`); a reused margin costs one identity test."""
+        last = self._last
+        if not any(self.parameter_std):
+            if last is not None and last[0] is covariance:
+                return self._last_floats
+            return tuple(self(x, u, w, covariance).tolist())
+        if self._G is None or not isinstance(covariance, np.ndarray):
+            return tuple(self(x, u, w, covariance).tolist())
+        # uncertain parameters: the state part once per covariance, the parameters' per call
+        sv = self._state_var
+        if sv is None or sv[0] is not covariance:
+            S = covariance
+            var = np.einsum("ij,jk,ik->i", self._G, S, self._G).tolist()
+            sv = self._state_var = (covariance, var)
+        gp = self._pfn(x, u, w, self._consts_p)
+        sd, npar, kappa, sqrt = self.parameter_std, len(self.uncertain), self.kappa, math.sqrt
+        if npar == 1:  # the common case, without the inner loop
+            s0 = sd[0]
+            return tuple(
+                [
+                    fl + kappa * sqrt(max(v + (g * s0) ** 2, 0.0))
+                    for fl, v, g in zip(self._floor, sv[1], gp, strict=True)
+                ]
+            )
+        out = []
+        for i, (fl, v) in enumerate(zip(self._floor, sv[1], strict=True)):
+            for j in range(npar):
+                v += (gp[i * npar + j] * sd[j]) ** 2
+            out.append(fl + kappa * sqrt(max(v, 0.0)))
+        return tuple(out)
 
     def __repr__(self) -> str:
         names = ", ".join(b.name for b in self.barriers)
         return f"<RobustMargin kappa={self.kappa:g} over [{names}]>"
+
+
+def _parameter(system: ControlAffineSystem, key: Any) -> sp.Symbol:
+    """The parameter symbol of ``system`` named by ``key`` (a symbol or its name)."""
+    for sym in system.params:
+        if sym == key or str(sym) == str(key):
+            return sym
+    raise ParameterError(
+        f"{key!r} is not a parameter of {system.name!r} (its parameters: "
+        f"{[str(p) for p in system.params]})."
+    )

@@ -42,6 +42,7 @@ import numpy as np
 
 from .. import codegen
 from ..errors import DimensionError, ParameterError, SimulationError, SolverError
+from ..filter import checks, fastpath
 from ..filter.safety_filter import SafetyFilter, Status
 from ..symbolic.systems import ControlAffineSystem
 
@@ -606,7 +607,19 @@ def simulate(
 def _controller(controller: Any, known: bool, m: int | None) -> Callable[..., tuple[Any, ...]]:
     """``ctrl(x, t, w) -> (u, u_nominal, psi, status code, slack)`` on lists of floats."""
     if isinstance(controller, SafetyFilter):
-        return controller._simulation_step(known)
+        general = controller._simulation_step(known)
+        fused = fastpath.observed_step(controller) if known else None
+        if fused is None:
+            return general
+        no_margin = no_slack = (0.0,) * controller.nb
+
+        def known_w(x, t, w):  # the true w given to the filter: the fused step with w
+            r = fused(x, w, no_margin)
+            if r is None:
+                return general(x, t, w)  # raises the precise error, or reports infeasibility
+            return [r[0]], [r[1]], r[2], r[3], no_slack
+
+        return known_w
     width = [m]
 
     def ctrl(x, t, w):
@@ -692,7 +705,14 @@ def _check_observer(
 
 
 class _Observer:
-    """Sensors -> estimator -> controller at one step, on the estimates only."""
+    """Sensors -> estimator -> controller at one step, on the estimates only.
+
+    Two paths with the same results: the general one (arrays, :meth:`SafetyFilter.solve`) and,
+    when every piece offers one, a path on plain floats: the estimator's ``correct_floats`` /
+    ``predict_floats``, the margin's ``floats`` and the filter's fused observed step
+    (:func:`cbfkit.filter.fastpath.observed_step`); a step the fused code cannot decide (an
+    empty interval, a non-finite value) goes through :meth:`SafetyFilter.solve`, which reports.
+    """
 
     def __init__(
         self, measurement: Any, estimator: Any, margin: Any, controller: Any, m: int | None
@@ -705,19 +725,35 @@ class _Observer:
         self.ny: int | None = None
         self.u_prev: np.ndarray | None = None
         self.width: list[int | None] = [m]
+        fused = fastpath.observed_step(controller) if self.is_filter else None
+        floats = all(
+            callable(getattr(estimator, f, None)) for f in ("correct_floats", "predict_floats")
+        )
+        self.fused = fused if floats else None
+        self.step = self._float_step if self.fused is not None else self._general_step
+        if self.fused is not None:
+            nb = controller.nb
+            self._no_slack = (0.0,) * nb
+            self._zero_margin = (0.0,) * nb
+            self._u_floats: list[float] = [0.0] * controller.m
+            self._margin_floats = getattr(margin, "floats", None)
 
-    def step(self, t: float, x: Any, w: Any) -> tuple[Any, ...]:
-        """``(u, u_nominal, psi, status code, slack, (x_hat, w_hat, y, margin))``."""
-        est = self.estimator
+    def _measure(self, t: float, x: Any, w: Any) -> list[float]:
         self.phase = "sensors"
-        y = np.asarray(self.measurement(t, np.array(x), np.array(w)), dtype=float).ravel()
-        yl = y.tolist()
+        y = self.measurement(t, np.array(x), np.array(w))
+        yl = y if type(y) is list else np.asarray(y, dtype=float).ravel().tolist()
         if self.ny is None:
             self.ny = len(yl)
         if len(yl) != self.ny or not math.isfinite(sum(yl)):
             raise DimensionError(f"the sensors returned {yl}; expected {self.ny} finite number(s).")
+        return yl
+
+    def _general_step(self, t: float, x: Any, w: Any) -> tuple[Any, ...]:
+        """``(u, u_nominal, psi, status code, slack, (x_hat, w_hat, y, margin))``."""
+        est = self.estimator
+        yl = self._measure(t, x, w)
         self.phase = "estimator"
-        est.correct(y)
+        est.correct(np.array(yl))
         xh, wh = est.x_hat, est.w_hat
         xl, wl = xh.tolist(), wh.tolist()
         if not math.isfinite(sum(xl) + sum(wl)):
@@ -729,16 +765,7 @@ class _Observer:
             if self.margin is not None:
                 u_prev = self.u_prev if self.u_prev is not None else np.zeros(flt.m)
                 mg = self.margin(xh, u_prev, wh, est.covariance)
-            res = flt.solve(
-                xh, w=wh if self.known else None, t=t, margin=mg if self.margin else None
-            )
-            if res.status is Status.FAILED:  # a failed solve never reaches the plant silently
-                raise SolverError(f"the filter's solver failed (status FAILED) at x_hat = {xl}.")
-            ua = res.u
-            u = ua.tolist()
-            out: tuple[Any, ...] = (u, res.u_nominal.tolist(), tuple(res.psi.tolist()))
-            out += (res.status.value, tuple(res.slack.tolist()))
-            self.u_prev = ua
+            out, ua = self._solve(t, xh, wh, mg if self.margin else None)
         else:
             u = _plain_output(self.controller(t, xh), self.width)
             ua = np.array(u)
@@ -747,6 +774,58 @@ class _Observer:
         est.predict(ua)
         mgl = tuple(mg.tolist()) if isinstance(mg, np.ndarray) else tuple(mg)
         return (*out, (tuple(xl), tuple(wl), tuple(yl), mgl))
+
+    def _solve(self, t: float, xh: Any, wh: Any, mg: Any) -> tuple[tuple[Any, ...], np.ndarray]:
+        """The general filter step: ``((u, k, psi, status code, slack), u array)``."""
+        res = self.controller.solve(xh, w=wh if self.known else None, t=t, margin=mg)
+        if res.status is Status.FAILED:  # a failed solve never reaches the plant silently
+            raise SolverError(
+                f"the filter's solver failed (status FAILED) at x_hat = {np.asarray(xh).tolist()}."
+            )
+        ua = res.u
+        self.u_prev = ua
+        out = (ua.tolist(), res.u_nominal.tolist(), tuple(res.psi.tolist()))
+        return (*out, res.status.value, tuple(res.slack.tolist())), ua
+
+    def _float_step(self, t: float, x: Any, w: Any) -> tuple[Any, ...]:
+        """:meth:`_general_step` on plain floats (the same values)."""
+        est = self.estimator
+        yl = self._measure(t, x, w)
+        self.phase = "estimator"
+        xl, wl = est.correct_floats(yl)
+        if not math.isfinite(sum(xl) + sum(wl)):
+            raise DimensionError(f"the estimate is not finite: x_hat = {list(xl)}, w_hat = {wl}.")
+        self.phase = "controller"
+        mg = self._zero_margin
+        if self.margin is not None:
+            mg = self._margin(xl, wl)
+        r = self.fused(xl, wl if self.known else (), mg)  # type: ignore[misc]
+        if r is not None:
+            u = [r[0]]
+            out: tuple[Any, ...] = (u, [r[1]], r[2], r[3], self._no_slack)
+        else:  # the general path decides (and reports)
+            out, _ = self._solve(
+                t, np.array(xl), np.array(wl), None if self.margin is None else np.array(mg)
+            )
+            u = out[0]
+        self._u_floats = u
+        self.phase = "estimator"
+        est.predict_floats(u)
+        return (*out, (xl, wl, tuple(yl), mg if self.margin is not None else ()))
+
+    def _margin(self, xl: Any, wl: Any) -> tuple[float, ...]:
+        """This step's margin as nb floats, checked (finite, >= 0)."""
+        cov = self.estimator.covariance
+        if self._margin_floats is not None:
+            mg = self._margin_floats(xl, self._u_floats, wl, cov)
+        else:
+            arr = self.margin(np.array(xl), np.array(self._u_floats), np.array(wl), cov)
+            mg = tuple(np.asarray(arr, dtype=float).ravel().tolist())
+        if len(mg) != len(self._zero_margin) or not (min(mg) >= 0.0 and math.isfinite(sum(mg))):
+            # the filter's own check gives the precise message
+            checks.margin(np.array(mg, dtype=float), (len(self._zero_margin),))
+            raise ParameterError(f"the margin must be finite and >= 0; got {list(mg)}.")
+        return mg
 
 
 def _flat(rows: Sequence[Sequence[float]], width: int) -> np.ndarray:
