@@ -174,6 +174,7 @@ class SafetyFilter:
         )
         self._w_runtime = self._rows.w_runtime
         self._float_path = self.solver == "interval"
+        self._cse = cse  # the fused observed step (fastpath.observed_step) compiles alike
         self._fused = (
             self._float_path
             and not self._solver.soft
