@@ -324,9 +324,21 @@ class _Output:
 # --- cbfkit run ----------------------------------------------------------------------------------
 
 
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+
+
+def _switch(text: str) -> bool:
+    """A yes/no option's value; anything else is refused (never read as false)."""
+    if text.lower() in _TRUE + _FALSE:
+        return text.lower() in _TRUE
+    raise argparse.ArgumentTypeError(
+        f"expected no value (on) or one of {'/'.join(_TRUE + _FALSE)}; got {text!r}"
+    )
+
+
 def _flag_type(default: Any) -> Callable[[str], Any]:
     if isinstance(default, bool):
-        return lambda s: s.lower() in ("1", "true", "yes", "on")
+        return _switch
     if isinstance(default, int):
         return int
     if isinstance(default, float):
@@ -343,13 +355,16 @@ def _scenario_parser(scen: Scenario, prog: str) -> argparse.ArgumentParser:
         "keeps the trajectory simulated so far, marked PARTIAL.",
     )
     for opt in scen.options:
+        # a yes/no option is a bare flag (--adapt-k2), and still takes a value (--adapt-k2 false)
+        switch = isinstance(opt.default, bool)
         parser.add_argument(
             f"--{opt.name.replace('_', '-')}",
             dest=opt.name,
             type=_flag_type(opt.default),
             default=opt.default,
             choices=opt.choices,
-            help=opt.help,
+            help=opt.help + (" (a bare flag turns it on; or give true/false)" if switch else ""),
+            **({"nargs": "?", "const": True} if switch else {}),
         )
     parser.add_argument(
         "--out",
