@@ -164,6 +164,17 @@ def test_cli_writes_its_files(tmp_path, capsys):
             1,
             "adapt_k2 needs the sensors of estimator='kalman'",
         ),
+        (  # the bare flag turns it on (and reaches the scenario's own check)
+            ["run", "bolt", "--estimator", "true", "--adapt-k2", "--duration", "5"],
+            1,
+            "adapt_k2 needs the sensors of estimator='kalman'",
+        ),
+        (
+            ["run", "bolt", "--adapt-k2", "maybe", "--duration", "5"],
+            2,
+            "argument --adapt-k2: expected no value (on) or one of 1/true/yes/on/0/false/no/off;"
+            " got 'maybe'",
+        ),
         (["run", "bolt", "--noise", "-0.5", "--duration", "5"], 1, "noise must be a finite"),
         (["run", "bolt", "--kappa", "nan", "--duration", "5"], 1, "kappa must be a finite"),
     ],
@@ -176,6 +187,23 @@ def test_bad_options_get_a_clear_message(argv, code, msg, tmp_path, capsys):
         got = exc.code
     assert got == code
     assert msg in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "flags, want",
+    [
+        ([], False),
+        (["--adapt-k2"], True),
+        (["--adapt-k2", "--duration", "5"], True),
+        (["--adapt-k2", "true"], True),
+        (["--adapt-k2", "false"], False),
+        (["--adapt-k2=off"], False),
+        (["--adapt-k2", "1"], True),
+    ],
+)
+def test_adapt_k2_is_a_bare_flag_and_still_takes_a_value(flags, want):
+    parser = cli._scenario_parser(bolt.scenario, "cbfkit run bolt")
+    assert parser.parse_args(flags).adapt_k2 is want
 
 
 def test_help_lists_every_option(capsys):
