@@ -337,12 +337,12 @@ class Sensors:
         self.params, self.noise = params, noise
         self._sigma = noise.sigmas()
         self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5E45]))
-        self._block = np.zeros((0, 4))
+        self._block: list[list[float]] = []
         self._i = 0
 
-    def _draw(self) -> np.ndarray:
+    def _draw(self) -> list[float]:
         if self._i >= len(self._block):  # noise in blocks: one generator call per 4096 steps
-            self._block = self._rng.standard_normal((self._BLOCK, 4)) * self._sigma
+            self._block = (self._rng.standard_normal((self._BLOCK, 4)) * self._sigma).tolist()
             self._i = 0
         row = self._block[self._i]
         self._i += 1
@@ -363,7 +363,7 @@ class Sensors:
         F_m = max(p.k2 * (x1 - x2), 0.0)
         w0 = float(w[0])
         a1 = (w0 - p.d1 * x3 - p.k1 * x1 - F_m) / p.m1
-        n2, n4, nf, na = self._draw().tolist()
+        n2, n4, nf, na = self._draw()
         return [x2 + n2, x4 + n4, F_m + nf, a1 + na]
 
 
@@ -432,7 +432,7 @@ def kalman_estimator(
 
 
 class StiffnessEstimator:
-    """An online estimate of the mooring line stiffness k2 from the sensors alone.
+    """An online estimate of the mooring line stiffness k2, and its uncertainty, from the sensors.
 
     **Why this regression.** The paper (its open problem 2) proposes the time-averaged force
     balance: over a long window the drum's acceleration averages out, so ``<F_m> = <F_g> + d2
@@ -454,8 +454,17 @@ class StiffnessEstimator:
     (the IMU's, after double integration) biases it low by about ``var(noise) / var(stretch)``,
     a few 1e-3 at the default noise levels.
 
+    **Its uncertainty.** The design value ``k2_0`` is a prior of standard deviation
+    ``prior_std * k2_0``; the regression adds the information ``c / (P s^2)``, where ``P`` is
+    the least-squares covariance factor, ``s^2`` the running mean square of the a-priori
+    residual (same memory) and ``c = min(1, 2 f_high decimate dt)`` the fraction of the
+    decimated samples that are independent (the signals are band-limited to ``f_high``). The
+    estimate :attr:`k2` is the precision-weighted mean of prior and regression and :attr:`std`
+    its standard deviation: before the regression has data (the first ``settle`` seconds) they
+    are the prior's, and the regression takes over as its information grows.
+
     Args:
-        k2_0: Initial estimate [N/m] (the controller's design value).
+        k2_0: Design value [N/m] (the controller's), the prior's mean.
         dt: Sampling period [s].
         f_low, f_high: Band edges [Hz] (the wave band; the 2.07 Hz PTO mode is excluded).
         memory: RLS memory [s].
@@ -465,6 +474,8 @@ class StiffnessEstimator:
             ``1 / f_low``): the heave's initial position and velocity are invisible to the IMU
             but not to the encoder, so the first seconds of ``x1_f - x2_f`` carry a transient
             that decays with the high-pass (time constant ``1 / (0.71 * 2 pi f_low)``).
+        prior_std: Standard deviation of the design value, relative to it [-] (0.15: the
+            design value is trusted to about +-30 % at two standard deviations).
     """
 
     def __init__(
@@ -476,6 +487,7 @@ class StiffnessEstimator:
         memory: float = 60.0,
         decimate: int = 10,
         settle: float | None = None,
+        prior_std: float = 0.15,
     ) -> None:
         from scipy import signal
 
@@ -489,6 +501,10 @@ class StiffnessEstimator:
             )
         if not (memory > 0 and np.isfinite(memory)):
             raise cbfkit.ParameterError(f"memory must be a positive time [s]; got {memory!r}.")
+        if not (prior_std > 0 and np.isfinite(prior_std)):
+            raise cbfkit.ParameterError(
+                f"prior_std must be a positive relative standard deviation; got {prior_std!r}."
+            )
         w0, w1 = 2 * np.pi * f_low, 2 * np.pi * f_high
         r2 = np.sqrt(2.0)
         den = np.polymul([1.0, r2 * w0, w0**2], [1.0, r2 * w1, w1**2])
@@ -501,21 +517,70 @@ class StiffnessEstimator:
         self._Ad = scipy_block_diag(Ag, Ag, Al)
         self._Bd = scipy_block_diag(Bg[:, None], Bg[:, None], Bl[:, None])
         self._C = scipy_block_diag(Cg[None, :], Cg[None, :], Cl[None, :])
-        self._s = np.zeros(self._Ad.shape[0])
-        self._AdT, self._BdT, self._CT = self._Ad.T.copy(), self._Bd.T.copy(), self._C.T.copy()
+        self._s: Any = None  # the filters' state (a tuple of floats once started)
+        self._step, self._out = self._kernels()
         self.decimate = int(decimate)
         lam = 1.0 - self.decimate * dt / memory
         # the regressor is a stretch [m], ~0.05 m: P0 = (k2_0 / 0.01 m)^2 lets the first
-        # seconds move the estimate freely
+        # seconds move the estimate freely (the prior enters through prior_std instead)
         self._rls = RecursiveLeastSquares([float(k2_0)], P0=(k2_0 / 1e-2) ** 2, forgetting=lam)
         self._count = 0
         self._settle = round((1.0 / f_low if settle is None else settle) / dt)
+        self._s2 = math.nan  # running mean square residual [N^2]
+        self._indep = min(1.0, 2.0 * f_high * self.decimate * dt)
+        self.k2_0, self.prior_std = float(k2_0), float(prior_std)
+        self._cache: tuple[float, float] | None = None
         self.dt = float(dt)
+
+    def _kernels(self) -> tuple[Any, Any]:
+        """The filters' step ``s -> Ad s + Bd v`` and output ``C s`` on plain floats."""
+        from cbfkit.estimation.floats import Kernel
+
+        ns = self._Ad.shape[0]
+        s = [f"s{i}" for i in range(ns)]
+        v = ["v0", "v1", "v2"]
+        step = Kernel("stiffness_filters", ["s", "v"])
+        step.lines += [f"{', '.join(s)}, = s", "v0, v1, v2 = v"]
+        rows = [f"{step.dot(self._Ad[i], s)} + {step.dot(self._Bd[i], v)}" for i in range(ns)]
+        step.lines.append(f"return ({''.join(r + ', ' for r in rows)})")
+        out = Kernel("stiffness_outputs", ["s"])
+        out.lines += [f"{', '.join(s)}, = s"]
+        out.lines.append(f"return ({', '.join(out.dot(self._C[i], s) for i in range(3))})")
+        return step.build(), out.build()
+
+    @property
+    def k2_regression(self) -> float:
+        """The regression's own estimate [N/m] (the design value until it has data)."""
+        return float(self._rls.theta[0])
+
+    def _information(self) -> float:
+        """The regression's information about k2 [1 / (N/m)^2] (0 before any data)."""
+        if self._rls.samples < 2 or not self._s2 > 0.0:
+            return 0.0
+        return self._indep / (float(self._rls.P[0, 0]) * self._s2)
+
+    def _posterior(self) -> tuple[float, float]:
+        """``(k2, std)``, recomputed only after a regression update."""
+        if self._cache is None:
+            i0, i1 = 1.0 / self.std_prior**2, self._information()
+            k2 = (i0 * self.k2_0 + i1 * self.k2_regression) / (i0 + i1)
+            self._cache = (k2, 1.0 / math.sqrt(i0 + i1))
+        return self._cache
 
     @property
     def k2(self) -> float:
-        """The current estimate [N/m]."""
-        return float(self._rls.theta[0])
+        """The estimate [N/m]: prior and regression, weighted by their precision."""
+        return self._posterior()[0]
+
+    @property
+    def std_prior(self) -> float:
+        """Standard deviation of the design value [N/m]."""
+        return self.prior_std * self.k2_0
+
+    @property
+    def std(self) -> float:
+        """Standard deviation of :attr:`k2` [N/m]."""
+        return self._posterior()[1]
 
     @property
     def samples(self) -> int:
@@ -525,14 +590,20 @@ class StiffnessEstimator:
     def update(self, y: Any) -> float:
         """Fuse one measurement ``y = (x2, x4, F_m, a1)`` (:class:`Sensors`); returns k2 [N/m]."""
         x2, _, F_m, a1 = (float(v) for v in y)
-        v = np.array([F_m, x2, a1])
-        if self._count == 0:  # start at rest on the first sample (as if it had always been)
-            self._s = np.linalg.solve(np.eye(self._Ad.shape[0]) - self._Ad, self._Bd @ v)
-        self._s = self._s @ self._AdT + v @ self._BdT
+        v = (F_m, x2, a1)
+        if self._s is None:  # start at rest on the first sample (as if it had always been)
+            n = self._Ad.shape[0]
+            self._s = tuple(np.linalg.solve(np.eye(n) - self._Ad, self._Bd @ v).tolist())
+        self._s = self._step(self._s, v)
         self._count += 1
         if self._count >= self._settle and self._count % self.decimate == 0:
-            Fm_f, x2_f, x1_f = (self._s @ self._CT).tolist()
-            self._rls.update([x1_f - x2_f], Fm_f)
+            Fm_f, x2_f, x1_f = self._out(self._s)
+            phi = x1_f - x2_f
+            e = Fm_f - phi * self.k2_regression  # the a-priori residual
+            lam = self._rls.forgetting
+            self._s2 = e * e if self._s2 != self._s2 else lam * self._s2 + (1.0 - lam) * e * e
+            self._rls.update([phi], Fm_f)
+            self._cache = None
         return self.k2
 
 
@@ -540,14 +611,21 @@ class AdaptiveStiffness:
     """An estimator that adapts k2 online and hands it to its users (the paper's item 2).
 
     It wraps a state estimator (a :func:`kalman_estimator`) and a :class:`StiffnessEstimator`:
-    every measurement goes to both; every ``update_every`` seconds after ``warmup`` the new k2
-    (kept within a factor 2 of the initial, design value) is pushed to the Kalman filter's
-    model (re-linearised and its steady-state gain recomputed, nothing re-derived), to each
-    ``users`` entry's ``update_params`` (the safety filter, its robust margin) and recorded in
-    ``history`` (time [s], k2 [N/m]).
+    every measurement goes to both. Every ``update_every`` seconds the stiffness estimate and
+    its standard deviation go to the users: the standard deviation to each ``set_parameter_std``
+    (a :class:`cbfkit.estimation.RobustMargin` declared ``uncertain=["k2"]``, which then keeps
+    the rows under that k2 error too), and k2 itself, when it has moved by more than
+    ``tolerance`` (relative) since it was last set, to the Kalman filter's model (re-linearised,
+    its steady-state gain recomputed, nothing re-derived) and to each ``update_params`` (the
+    safety filter, the margin). k2 is kept within a factor 2 of the design value. ``history``
+    records (time [s], k2 [N/m], std [N/m]) at each change.
 
-    It follows the :class:`cbfkit.estimation.Estimator` interface, so :func:`cbfkit.simulate`
-    drives it like any estimator.
+    Before the regression has data the estimate is the design value with the prior's standard
+    deviation, so the margin covers the prior uncertainty from the first step; as data comes in,
+    k2 moves to the regression's and the margin shrinks with its standard deviation.
+
+    It follows the :class:`cbfkit.estimation.Estimator` interface (and its float path), so
+    :func:`cbfkit.simulate` drives it like any estimator.
     """
 
     def __init__(
@@ -557,26 +635,60 @@ class AdaptiveStiffness:
         stiffness: StiffnessEstimator,
         users: Sequence[Any] = (),
         update_every: float = 1.0,
-        warmup: float = 30.0,
+        tolerance: float = 1e-3,
     ) -> None:
+        if not (tolerance >= 0.0 and np.isfinite(tolerance)):
+            raise cbfkit.ParameterError(
+                f"tolerance must be a finite relative change >= 0; got {tolerance!r}."
+            )
         self.kalman, self.lin, self.stiffness = kalman, linearisation, stiffness
         self.users = tuple(users)
         self.n, self.q = kalman.n, kalman.q
         self._every = max(1, round(update_every / kalman.dt))
-        self._warm = round(warmup / kalman.dt)
+        self._tol = float(tolerance)
         self._k = 0
-        self.history: list[tuple[float, float]] = [(0.0, stiffness.k2)]
-        self.k2 = self._k2_design = stiffness.k2
+        self.k2 = self._k2_design = stiffness.k2_0
+        self.std = stiffness.std
+        self.history: list[tuple[float, float, float]] = [(0.0, self.k2, self.std)]
+        self._tell_std(self.std)
+
+    def _tell_std(self, std: float) -> None:
+        for user in self.users:
+            if hasattr(user, "set_parameter_std"):
+                user.set_parameter_std({_S.k2: std})
+
+    def _adapt(self) -> None:
+        self._k += 1
+        if self._k % self._every:
+            return
+        st = self.stiffness
+        k2, std = st.k2, st.std
+        if not (np.isfinite(k2) and np.isfinite(std)):
+            return
+        # a regression gone astray (a fault, a slack-line storm) never reaches the filter
+        # as an absurd stiffness: within a factor 2 of the design value
+        k2 = min(max(k2, 0.5 * self._k2_design), 2.0 * self._k2_design)
+        moved = abs(k2 - self.k2) > self._tol * self.k2
+        if moved:
+            self._push(k2)
+        if std != self.std:
+            self.std = std
+            self._tell_std(std)
+        if moved or std != self.history[-1][2]:
+            self.history.append((self._k * self.kalman.dt, self.k2, self.std))
 
     def correct(self, y: Any) -> None:
         """Fuse ``y`` in the state estimate and the stiffness regression."""
         self.kalman.correct(y)
-        k2 = self.stiffness.update(y)
-        self._k += 1
-        if self._k >= self._warm and self._k % self._every == 0 and np.isfinite(k2):
-            # a regression gone astray (a fault, a slack-line storm) never reaches the filter
-            # as an absurd stiffness: within a factor 2 of the design value
-            self._push(min(max(k2, 0.5 * self._k2_design), 2.0 * self._k2_design))
+        self.stiffness.update(y)
+        self._adapt()
+
+    def correct_floats(self, y: Sequence[float]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """:meth:`correct` on plain floats; returns ``(x_hat, w_hat)``."""
+        out = self.kalman.correct_floats(y)
+        self.stiffness.update(y)
+        self._adapt()
+        return out
 
     def _push(self, k2: float) -> None:
         self.k2 = k2
@@ -584,11 +696,14 @@ class AdaptiveStiffness:
         self.kalman.set_model(self.lin.at(np.zeros(4)))
         for user in self.users:
             user.update_params({_S.k2: k2})
-        self.history.append((self._k * self.kalman.dt, k2))
 
     def predict(self, u: Any) -> None:
         """Propagate the state estimate."""
         self.kalman.predict(u)
+
+    def predict_floats(self, u: Sequence[float]) -> None:
+        """:meth:`predict` on plain floats."""
+        self.kalman.predict_floats(u)
 
     @property
     def x_hat(self) -> np.ndarray:
@@ -947,7 +1062,8 @@ def closed_loop(
         levels = SensorNoise().scaled(noise)
         kf = kalman_estimator(controller_params, dt, levels, sea.sea.hs, sea.sea.tp)
         flt = safety_filter(controller_params, solver=solver, disturbance="known")
-        margin = RobustMargin.for_filter(flt, kappa)
+        # adapting k2, the margin also covers the k2 estimate's uncertainty (its std)
+        margin = RobustMargin.for_filter(flt, kappa, uncertain=[_S.k2] if adapt_k2 else ())
         est: Any = kf
         if adapt_k2:
             est = AdaptiveStiffness(
@@ -968,7 +1084,8 @@ def closed_loop(
             margin=margin,
         )
         if adapt_k2:
-            info["k2_history"] = np.array(est.history)
+            info["k2_history"] = np.array(est.history)[:, :2]
+            info["k2_std"] = est.std
     hist = info["k2_history"]
     info["k2"] = float(hist[-1, 1])
     if hist[-1, 0] < duration:  # the last value holds to the end
