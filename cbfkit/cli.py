@@ -357,6 +357,7 @@ def _scenario_parser(scen: Scenario, prog: str) -> argparse.ArgumentParser:
     for opt in scen.options:
         # a yes/no option is a bare flag (--adapt-k2), and still takes a value (--adapt-k2 false)
         switch = isinstance(opt.default, bool)
+        bare: dict[str, Any] = {"nargs": "?", "const": True} if switch else {}
         parser.add_argument(
             f"--{opt.name.replace('_', '-')}",
             dest=opt.name,
@@ -364,7 +365,7 @@ def _scenario_parser(scen: Scenario, prog: str) -> argparse.ArgumentParser:
             default=opt.default,
             choices=opt.choices,
             help=opt.help + (" (a bare flag turns it on; or give true/false)" if switch else ""),
-            **({"nargs": "?", "const": True} if switch else {}),
+            **bare,
         )
     parser.add_argument(
         "--out",
