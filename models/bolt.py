@@ -358,8 +358,12 @@ class Sensors:
 
     def __call__(self, t: float, x: Any, w: Any) -> list[float]:
         """The noisy measurement at time ``t`` [s] (4 floats; plain floats, per step)."""
+        return self.floats(t, x.tolist() if isinstance(x, np.ndarray) else x, w)
+
+    def floats(self, t: float, x: Sequence[float], w: Sequence[float]) -> list[float]:
+        """:meth:`__call__` on sequences of plain floats (the float path of cbfkit.simulate)."""
         p = self.params
-        x1, x2, x3, x4 = x.tolist() if isinstance(x, np.ndarray) else x
+        x1, x2, x3, x4 = x
         F_m = max(p.k2 * (x1 - x2), 0.0)
         w0 = float(w[0])
         a1 = (w0 - p.d1 * x3 - p.k1 * x1 - F_m) / p.m1

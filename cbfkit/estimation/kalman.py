@@ -131,6 +131,7 @@ class KalmanFilter:
         # the estimate, and the arrays are refreshed from it before any array method
         self._zl: Any = None
         self._ul: Any = None
+        self._pending: Any = None
         if self.steady_state:
             self._P = self._P_pred
             if P0 is not None:
@@ -231,38 +232,52 @@ class KalmanFilter:
 
     def _float_kernels(self, Ad: np.ndarray, Bd: np.ndarray, K: np.ndarray) -> None:
         """The steady-state step on plain floats (:mod:`cbfkit.estimation.floats`): the same
-        operations as :meth:`correct` and :meth:`predict`, row by row."""
+        operations as :meth:`correct` and :meth:`predict`, row by row, as three functions:
+        ``correct(z, y, u)``, ``predict(z, u)`` and both in one call, ``predict_correct(z, u,
+        y)`` (the predict of one step and the correct of the next, as the loop runs them)."""
         nz, ny, m = self.nz, self.ny, self.m
         z = [f"z{i}" for i in range(nz)]
-        y = [f"y{i}" for i in range(ny)]
         u = [f"u{i}" for i in range(m)]
         unpack = [f"{', '.join(z)}, = z", f"{', '.join(u)}, = u"]
+
+        def predict_lines(kern: Kernel, out: list[str]) -> None:
+            for j in range(nz):
+                e = kern.dot(Ad[j], z)
+                if np.any(Bd[j]):
+                    e = f"{e} + {kern.dot(Bd[j], u)}"
+                if self._has_bd:
+                    e = f"({e}) + {kern.const(self._bd[j])}"
+                kern.lines.append(f"{out[j]} = {e}")
+
+        def correct_lines(kern: Kernel, zs: list[str]) -> None:
+            kern.lines.append(f"{''.join(f'y{i}, ' for i in range(ny))}= y")
+            for i in range(ny):
+                r = f"y{i} - {kern.dot(self._Cz[i], zs)}"
+                if self._has_D:
+                    r = f"({r}) - {kern.dot(self.model.D[i], u)}"
+                if self._has_cy:
+                    r = f"({r}) - {kern.const(self._cy[i])}"
+                kern.lines.append(f"r{i} = {r}")
+            r_names = [f"r{i}" for i in range(ny)]
+            kern.lines += [f"c{j} = {zs[j]} + {kern.dot(K[j], r_names)}" for j in range(nz)]
+            c = [f"c{j}" for j in range(nz)]
+            w = [kern.dot(self._Hw[j], c[self.n :]) for j in range(self.q)]
+            kern.lines.append(f"return ({', '.join(c)},), ({''.join(v + ', ' for v in w)})")
+
+        p = [f"p{j}" for j in range(nz)]
         kc = Kernel("kalman_correct", ["z", "y", "u"])
-        kc.lines += [*unpack, f"{', '.join(y)}, = y"]
-        for i in range(ny):
-            r = f"y{i} - {kc.dot(self._Cz[i], z)}"
-            if self._has_D:
-                r = f"({r}) - {kc.dot(self.model.D[i], u)}"
-            if self._has_cy:
-                r = f"({r}) - {kc.const(self._cy[i])}"
-            kc.lines.append(f"r{i} = {r}")
-        r_names = [f"r{i}" for i in range(ny)]
-        kc.lines += [f"c{j} = z{j} + {kc.dot(K[j], r_names)}" for j in range(nz)]
-        c = [f"c{j}" for j in range(nz)]
-        w = [kc.dot(self._Hw[j], c[self.n :]) for j in range(self.q)]
-        kc.lines.append(f"return ({', '.join(c)},), ({''.join(v + ', ' for v in w)})")
-        self._correct_fn = kc.build()
+        kc.lines += unpack
+        correct_lines(kc, z)
         kp = Kernel("kalman_predict", ["z", "u"])
         kp.lines += unpack
-        for j in range(nz):
-            e = kp.dot(Ad[j], z)
-            if np.any(Bd[j]):
-                e = f"{e} + {kp.dot(Bd[j], u)}"
-            if self._has_bd:
-                e = f"({e}) + {kp.const(self._bd[j])}"
-            kp.lines.append(f"p{j} = {e}")
-        kp.lines.append(f"return ({''.join(f'p{j}, ' for j in range(nz))})")
-        self._predict_fn = kp.build()
+        predict_lines(kp, p)
+        kp.lines.append(f"return ({''.join(f'{v}, ' for v in p)})")
+        kb = Kernel("kalman_predict_correct", ["z", "u", "y"])
+        kb.lines += unpack
+        predict_lines(kb, p)
+        correct_lines(kb, p)
+        self._correct_fn, self._predict_fn = kc.build(), kp.build()
+        self._predict_correct_fn = kb.build()
 
     def set_model(self, model: LinearModel) -> None:
         """Replace the plant model (same sizes), keeping the current estimate; the steady-state
@@ -272,14 +287,22 @@ class KalmanFilter:
                 f"the new model has sizes (n, m, q, ny) = {(model.n, model.m, model.q, model.ny)}"
                 f"; this filter's are {(self.n, self.m, self.q, self.ny)}."
             )
+        self._flush()  # a predict still pending ran under the old model
         self._set_model(model)
         if self.steady_state:
             self._P = self._P_corr if self._corrected else self._P_pred
 
     # --- the two steps ---------------------------------------------------------------------
 
+    def _flush(self) -> None:
+        """Run a predict that :meth:`predict_floats` left pending."""
+        if self._pending is not None:
+            self._zl = self._predict_fn(self._zl, self._pending)
+            self._pending = None
+
     def _arrays(self) -> None:
         """Hand the estimate back from the float path to the arrays."""
+        self._flush()
         if self._zl is not None:
             self._z = np.array(self._zl, dtype=float)
             self._u = np.array(self._ul, dtype=float)
@@ -350,9 +373,13 @@ class KalmanFilter:
         if not self.steady_state or self.batch is not None:
             self.correct(np.asarray(y, dtype=float))
             return tuple(self.x_hat.tolist()), tuple(self.w_hat.tolist())
-        if self._zl is None:
-            self._zl, self._ul = self._z.tolist(), self._u.tolist()
-        z, w = self._correct_fn(self._zl, y, self._ul)
+        if self._pending is not None:  # the last predict and this correct in one call
+            z, w = self._predict_correct_fn(self._zl, self._pending, y)
+            self._pending = None
+        else:
+            if self._zl is None:
+                self._zl, self._ul = self._z.tolist(), self._u.tolist()
+            z, w = self._correct_fn(self._zl, y, self._ul)
         self._zl = z
         self._P = self._P_corr
         self._corrected = True
@@ -363,12 +390,13 @@ class KalmanFilter:
         if not self.steady_state or self.batch is not None:
             self.predict(np.asarray(u, dtype=float))
             return
-        if self._zl is None:
-            self._zl, self._ul = self._z.tolist(), self._u.tolist()
         if len(u) != self.m:
             raise DimensionError(f"u must have {self.m} entries; got {list(u)}.")
-        self._zl = self._predict_fn(self._zl, u)
-        self._ul = list(u)
+        self._flush()
+        if self._zl is None:
+            self._zl = self._z.tolist()
+        # the predict runs with the next correct (predict_correct), or when the estimate is read
+        self._pending = self._ul = list(u)
         self._P = self._P_pred
         self._corrected = False
 

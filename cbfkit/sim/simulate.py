@@ -730,18 +730,25 @@ class _Observer:
             callable(getattr(estimator, f, None)) for f in ("correct_floats", "predict_floats")
         )
         self.fused = fused if floats else None
-        self.step = self._float_step if self.fused is not None else self._general_step
+        self.step: Callable[..., tuple[Any, ...]] = self._general_step
         if self.fused is not None:
             nb = controller.nb
             self._no_slack = (0.0,) * nb
             self._zero_margin = (0.0,) * nb
             self._u_floats: list[float] = [0.0] * controller.m
             self._margin_floats = getattr(margin, "floats", None)
+            self.step = self._float_step_function()
 
     def _measure(self, t: float, x: Any, w: Any) -> list[float]:
         self.phase = "sensors"
         y = self.measurement(t, np.array(x), np.array(w))
         yl = y if type(y) is list else np.asarray(y, dtype=float).ravel().tolist()
+        if len(yl) != self.ny or not math.isfinite(sum(yl)):
+            return self._checked(yl)
+        return yl
+
+    def _checked(self, yl: list[float]) -> list[float]:
+        """The first measurement sets ny; later ones must have ny finite numbers."""
         if self.ny is None:
             self.ny = len(yl)
         if len(yl) != self.ny or not math.isfinite(sum(yl)):
@@ -787,31 +794,49 @@ class _Observer:
         out = (ua.tolist(), res.u_nominal.tolist(), tuple(res.psi.tolist()))
         return (*out, res.status.value, tuple(res.slack.tolist())), ua
 
-    def _float_step(self, t: float, x: Any, w: Any) -> tuple[Any, ...]:
-        """:meth:`_general_step` on plain floats (the same values)."""
-        est = self.estimator
-        yl = self._measure(t, x, w)
-        self.phase = "estimator"
-        xl, wl = est.correct_floats(yl)
-        if not math.isfinite(sum(xl) + sum(wl)):
-            raise DimensionError(f"the estimate is not finite: x_hat = {list(xl)}, w_hat = {wl}.")
-        self.phase = "controller"
-        mg = self._zero_margin
-        if self.margin is not None:
-            mg = self._margin(xl, wl)
-        r = self.fused(xl, wl if self.known else (), mg)  # type: ignore[misc]
-        if r is not None:
-            u = [r[0]]
-            out: tuple[Any, ...] = (u, [r[1]], r[2], r[3], self._no_slack)
-        else:  # the general path decides (and reports)
-            out, _ = self._solve(
-                t, np.array(xl), np.array(wl), None if self.margin is None else np.array(mg)
-            )
-            u = out[0]
-        self._u_floats = u
-        self.phase = "estimator"
-        est.predict_floats(u)
-        return (*out, (xl, wl, tuple(yl), mg if self.margin is not None else ()))
+    def _float_step_function(self) -> Callable[..., tuple[Any, ...]]:
+        """:meth:`_general_step` on plain floats (the same values), as one closure: every
+        name it needs is bound once, not looked up per step."""
+        est, fused, known = self.estimator, self.fused, self.known
+        assert fused is not None
+        correct, predict = est.correct_floats, est.predict_floats
+        measure_floats = getattr(self.measurement, "floats", None)
+        zero, no_slack, has_margin = self._zero_margin, self._no_slack, self.margin is not None
+        margin = self._margin
+        isfinite = math.isfinite
+        state = self
+
+        def step(t: float, x: Any, w: Any) -> tuple[Any, ...]:
+            state.phase = "sensors"
+            if measure_floats is not None:
+                y = measure_floats(t, x, w)
+                yl = y if type(y) is list else np.asarray(y, dtype=float).ravel().tolist()
+                if len(yl) != state.ny or not isfinite(sum(yl)):
+                    yl = state._checked(yl)
+            else:
+                yl = state._measure(t, x, w)
+            state.phase = "estimator"
+            xl, wl = correct(yl)
+            if not isfinite(sum(xl) + sum(wl)):
+                raise DimensionError(
+                    f"the estimate is not finite: x_hat = {list(xl)}, w_hat = {wl}."
+                )
+            state.phase = "controller"
+            mg = margin(xl, wl) if has_margin else zero
+            r = fused(xl, wl if known else (), mg)
+            if r is not None:
+                u = [r[0]]
+                out: tuple[Any, ...] = (u, [r[1]], r[2], r[3], no_slack)
+            else:  # the general path decides (and reports)
+                mga = np.array(mg) if has_margin else None
+                out, _ = state._solve(t, np.array(xl), np.array(wl), mga)
+                u = out[0]
+            state._u_floats = u
+            state.phase = "estimator"
+            predict(u)
+            return (*out, (xl, wl, tuple(yl), mg if has_margin else ()))
+
+        return step
 
     def _margin(self, xl: Any, wl: Any) -> tuple[float, ...]:
         """This step's margin as nb floats, checked (finite, >= 0)."""
