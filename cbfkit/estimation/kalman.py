@@ -132,6 +132,8 @@ class KalmanFilter:
         self._zl: Any = None
         self._ul: Any = None
         self._pending: Any = None
+        #: the float kernels apply: one copy, steady-state gain
+        self._kernels = self.steady_state and batch is None
         if self.steady_state:
             self._P = self._P_pred
             if P0 is not None:
@@ -370,12 +372,12 @@ class KalmanFilter:
         operations as :meth:`correct`, summed row by row; :mod:`cbfkit.estimation.floats`),
         else :meth:`correct` itself. The caller checks ``y`` (ny finite numbers).
         """
-        if not self.steady_state or self.batch is not None:
-            self.correct(np.asarray(y, dtype=float))
-            return tuple(self.x_hat.tolist()), tuple(self.w_hat.tolist())
         if self._pending is not None:  # the last predict and this correct in one call
             z, w = self._predict_correct_fn(self._zl, self._pending, y)
             self._pending = None
+        elif not self._kernels:
+            self.correct(np.asarray(y, dtype=float))
+            return tuple(self.x_hat.tolist()), tuple(self.w_hat.tolist())
         else:
             if self._zl is None:
                 self._zl, self._ul = self._z.tolist(), self._u.tolist()
@@ -387,13 +389,14 @@ class KalmanFilter:
 
     def predict_floats(self, u: Sequence[float]) -> None:
         """:meth:`predict` under m plain floats (see :meth:`correct_floats`)."""
-        if not self.steady_state or self.batch is not None:
+        if not self._kernels:
             self.predict(np.asarray(u, dtype=float))
             return
         if len(u) != self.m:
             raise DimensionError(f"u must have {self.m} entries; got {list(u)}.")
-        self._flush()
-        if self._zl is None:
+        if self._pending is not None:
+            self._flush()
+        elif self._zl is None:
             self._zl = self._z.tolist()
         # the predict runs with the next correct (predict_correct), or when the estimate is read
         self._pending = self._ul = list(u)

@@ -737,6 +737,7 @@ class _Observer:
             self._zero_margin = (0.0,) * nb
             self._u_floats: list[float] = [0.0] * controller.m
             self._margin_floats = getattr(margin, "floats", None)
+            self._margin_checked: Any = None
             self.step = self._float_step_function()
 
     def _measure(self, t: float, x: Any, w: Any) -> list[float]:
@@ -796,53 +797,71 @@ class _Observer:
 
     def _float_step_function(self) -> Callable[..., tuple[Any, ...]]:
         """:meth:`_general_step` on plain floats (the same values), as one closure: every
-        name it needs is bound once, not looked up per step."""
+        name it needs is bound once, and the phase is set only when a stage fails (a ``try``
+        costs nothing until it raises)."""
         est, fused, known = self.estimator, self.fused, self.known
         assert fused is not None
         correct, predict = est.correct_floats, est.predict_floats
-        measure_floats = getattr(self.measurement, "floats", None)
+        measure = getattr(self.measurement, "floats", None)
         zero, no_slack, has_margin = self._zero_margin, self._no_slack, self.margin is not None
         margin = self._margin
         isfinite = math.isfinite
         state = self
+        no_w = ()
 
         def step(t: float, x: Any, w: Any) -> tuple[Any, ...]:
-            state.phase = "sensors"
-            if measure_floats is not None:
-                y = measure_floats(t, x, w)
-                yl = y if type(y) is list else np.asarray(y, dtype=float).ravel().tolist()
-                if len(yl) != state.ny or not isfinite(sum(yl)):
-                    yl = state._checked(yl)
-            else:
-                yl = state._measure(t, x, w)
-            state.phase = "estimator"
-            xl, wl = correct(yl)
-            if not isfinite(sum(xl) + sum(wl)):
-                raise DimensionError(
-                    f"the estimate is not finite: x_hat = {list(xl)}, w_hat = {wl}."
-                )
-            state.phase = "controller"
-            mg = margin(xl, wl) if has_margin else zero
-            r = fused(xl, wl if known else (), mg)
-            if r is not None:
-                u = [r[0]]
-                out: tuple[Any, ...] = (u, [r[1]], r[2], r[3], no_slack)
-            else:  # the general path decides (and reports)
-                mga = np.array(mg) if has_margin else None
-                out, _ = state._solve(t, np.array(xl), np.array(wl), mga)
-                u = out[0]
-            state._u_floats = u
-            state.phase = "estimator"
-            predict(u)
-            return (*out, (xl, wl, tuple(yl), mg if has_margin else ()))
+            try:
+                if measure is not None:
+                    yl = measure(t, x, w)
+                    if type(yl) is not list:
+                        yl = np.asarray(yl, dtype=float).ravel().tolist()
+                    if len(yl) != state.ny or not isfinite(sum(yl)):
+                        yl = state._checked(yl)
+                else:
+                    yl = state._measure(t, x, w)
+            except Exception:
+                state.phase = "sensors"
+                raise
+            try:
+                xl, wl = correct(yl)
+                if not isfinite(sum(xl) + sum(wl)):
+                    raise DimensionError(
+                        f"the estimate is not finite: x_hat = {list(xl)}, w_hat = {wl}."
+                    )
+            except Exception:
+                state.phase = "estimator"
+                raise
+            try:
+                mg = margin(xl, wl) if has_margin else zero
+                r = fused(xl, wl if known else no_w, mg)
+                if r is not None:
+                    u = [r[0]]
+                    out: tuple[Any, ...] = (u, [r[1]], r[2], r[3], no_slack)
+                else:  # the general path decides (and reports)
+                    mga = np.array(mg) if has_margin else None
+                    out, _ = state._solve(t, np.array(xl), np.array(wl), mga)
+                    u = out[0]
+                state._u_floats = u
+            except Exception:
+                state.phase = "controller"
+                raise
+            try:
+                predict(u)
+            except Exception:
+                state.phase = "estimator"
+                raise
+            return (*out, (xl, wl, tuple(yl), mg if has_margin else no_w))
 
         return step
 
     def _margin(self, xl: Any, wl: Any) -> tuple[float, ...]:
-        """This step's margin as nb floats, checked (finite, >= 0)."""
+        """This step's margin as nb floats, checked (finite, >= 0) unless it is the very
+        tuple checked at the previous step (a margin that reuses its value)."""
         cov = self.estimator.covariance
         if self._margin_floats is not None:
             mg = self._margin_floats(xl, self._u_floats, wl, cov)
+            if mg is self._margin_checked:
+                return mg
         else:
             arr = self.margin(np.array(xl), np.array(self._u_floats), np.array(wl), cov)
             mg = tuple(np.asarray(arr, dtype=float).ravel().tolist())
@@ -850,6 +869,7 @@ class _Observer:
             # the filter's own check gives the precise message
             checks.margin(np.array(mg, dtype=float), (len(self._zero_margin),))
             raise ParameterError(f"the margin must be finite and >= 0; got {list(mg)}.")
+        self._margin_checked = mg
         return mg
 
 
