@@ -435,6 +435,16 @@ def kalman_estimator(
     )
 
 
+def _controllable_form(num: Any, den: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(A, B, C)`` of the strictly proper ``num(s) / den(s)`` (``den`` monic) in controllable
+    canonical form, as ``scipy.signal.tf2ss`` gives them (without importing scipy.signal)."""
+    den = np.asarray(den, dtype=float)
+    k = den.size
+    num = np.concatenate([np.zeros(k - len(num)), np.asarray(num, dtype=float)])
+    A = np.vstack([-den[None, 1:], np.eye(k - 2, k - 1)])
+    return A, np.eye(k - 1, 1), (num[1:] - num[0] * den[1:])[None, :]
+
+
 class StiffnessEstimator:
     """An online estimate of the mooring line stiffness k2, and its uncertainty, from the sensors.
 
@@ -493,8 +503,6 @@ class StiffnessEstimator:
         settle: float | None = None,
         prior_std: float = 0.15,
     ) -> None:
-        from scipy import signal
-
         from cbfkit.estimation import RecursiveLeastSquares, discretise
 
         if not (k2_0 > 0 and np.isfinite(k2_0)):
@@ -514,7 +522,7 @@ class StiffnessEstimator:
         den = np.polymul([1.0, r2 * w0, w0**2], [1.0, r2 * w1, w1**2])
         blocks = []
         for num in ([w1**2, 0.0, 0.0], [w1**2]):  # G for F_m and x2, G / s^2 for a1
-            A, B, C, _ = signal.tf2ss(num, den)
+            A, B, C = _controllable_form(num, den)
             Ad, Bd, _ = discretise(A, B, np.zeros_like(A), dt)
             blocks.append((Ad, Bd[:, 0], C[0]))
         (Ag, Bg, Cg), (Al, Bl, Cl) = blocks
@@ -593,8 +601,8 @@ class StiffnessEstimator:
 
     def update(self, y: Any) -> float:
         """Fuse one measurement ``y = (x2, x4, F_m, a1)`` (:class:`Sensors`); returns k2 [N/m]."""
-        x2, _, F_m, a1 = (float(v) for v in y)
-        v = (F_m, x2, a1)
+        x2, _, F_m, a1 = y
+        v = (float(F_m), float(x2), float(a1))
         if self._s is None:  # start at rest on the first sample (as if it had always been)
             n = self._Ad.shape[0]
             self._s = tuple(np.linalg.solve(np.eye(n) - self._Ad, self._Bd @ v).tolist())
@@ -606,7 +614,7 @@ class StiffnessEstimator:
             e = Fm_f - phi * self.k2_regression  # the a-priori residual
             lam = self._rls.forgetting
             self._s2 = e * e if self._s2 != self._s2 else lam * self._s2 + (1.0 - lam) * e * e
-            self._rls.update([phi], Fm_f)
+            self._rls.update_scalar(phi, Fm_f)
             self._cache = None
         return self.k2
 
@@ -640,6 +648,8 @@ class AdaptiveStiffness:
         users: Sequence[Any] = (),
         update_every: float = 1.0,
         tolerance: float = 1e-3,
+        max_step: float = 0.05,
+        keep: str = "outputs",
     ) -> None:
         if not (tolerance >= 0.0 and np.isfinite(tolerance)):
             raise cbfkit.ParameterError(
@@ -650,6 +660,14 @@ class AdaptiveStiffness:
         self.n, self.q = kalman.n, kalman.q
         self._every = max(1, round(update_every / kalman.dt))
         self._tol = float(tolerance)
+        if not (max_step > 0.0 and np.isfinite(max_step)):
+            raise cbfkit.ParameterError(
+                f"max_step must be a positive relative change per update; got {max_step!r}."
+            )
+        self._max_step = float(max_step)
+        if keep not in ("estimate", "outputs"):
+            raise cbfkit.ParameterError(f"keep must be 'estimate' or 'outputs'; got {keep!r}.")
+        self.keep = keep
         self._k = 0
         self.k2 = self._k2_design = stiffness.k2_0
         self.std = stiffness.std
@@ -672,9 +690,14 @@ class AdaptiveStiffness:
         # a regression gone astray (a fault, a slack-line storm) never reaches the filter
         # as an absurd stiffness: within a factor 2 of the design value
         k2 = min(max(k2, 0.5 * self._k2_design), 2.0 * self._k2_design)
-        moved = abs(k2 - self.k2) > self._tol * self.k2
+        # the model in use moves toward the estimate by at most max_step per update (a model
+        # jump would shake the state estimate); the margin covers what is left of the way
+        step = self._max_step * self.k2
+        k2_used = self.k2 + min(max(k2 - self.k2, -step), step)
+        std = math.hypot(std, k2 - k2_used)
+        moved = abs(k2_used - self.k2) > self._tol * self.k2
         if moved:
-            self._push(k2)
+            self._push(k2_used)
         if std != self.std:
             self.std = std
             self._tell_std(std)
@@ -697,7 +720,8 @@ class AdaptiveStiffness:
     def _push(self, k2: float) -> None:
         self.k2 = k2
         self.lin.update_params({_S.k2: k2})
-        self.kalman.set_model(self.lin.at(np.zeros(4)))
+        # the estimate keeps what the sensors said (the line force stays, the stretch rescales)
+        self.kalman.set_model(self.lin.at(np.zeros(4)), keep=self.keep)
         for user in self.users:
             user.update_params({_S.k2: k2})
 

@@ -281,18 +281,51 @@ class KalmanFilter:
         self._correct_fn, self._predict_fn = kc.build(), kp.build()
         self._predict_correct_fn = kb.build()
 
-    def set_model(self, model: LinearModel) -> None:
-        """Replace the plant model (same sizes), keeping the current estimate; the steady-state
-        gain is recomputed (e.g. after an adapted parameter)."""
+    def set_model(self, model: LinearModel, keep: str = "estimate") -> None:
+        """Replace the plant model (same sizes); the steady-state gain is recomputed (e.g. after
+        an adapted parameter).
+
+        Args:
+            model: The new model.
+            keep: ``"estimate"``: the estimate ``z`` stays as it is. ``"outputs"``: ``z`` moves
+                to the estimate closest to it in the covariance's metric whose predicted
+                measurement under the new model equals that of ``z`` under the old one,
+                ``z += P C'^T (C' P C'^T)^-1 (y_old - y_new)`` (a noise-free correction by the
+                pseudo-measurement ``y_old``): what the sensors said is kept, so the filter
+                does not mistake the model change for a jump of the state. With an adapted
+                stiffness, e.g., the line stretch is rescaled so that the estimated line
+                force is unchanged.
+        """
         if (model.n, model.m, model.q, model.ny) != (self.n, self.m, self.q, self.ny):
             raise DimensionError(
                 f"the new model has sizes (n, m, q, ny) = {(model.n, model.m, model.q, model.ny)}"
                 f"; this filter's are {(self.n, self.m, self.q, self.ny)}."
             )
-        self._flush()  # a predict still pending ran under the old model
+        if keep not in ("estimate", "outputs"):
+            raise ParameterError(f"keep must be 'estimate' or 'outputs'; got {keep!r}.")
+        self._arrays()  # a predict still pending runs under the old model
+        y_old = self._predicted_outputs() if keep == "outputs" else None
         self._set_model(model)
         if self.steady_state:
             self._P = self._P_corr if self._corrected else self._P_pred
+        if y_old is not None:
+            C, P = self._Cz, self._P
+            PCT = P @ C.T
+            S = C @ PCT
+            dy = y_old - self._predicted_outputs()
+            if S.ndim == 2:  # one covariance (steady-state, or one copy)
+                dz = np.linalg.lstsq(S, dy.T, rcond=None)[0].T @ PCT.T
+            else:  # one per copy of a batch
+                X = np.linalg.solve(S, dy[..., None])[..., 0]
+                dz = np.einsum("bij,bj->bi", PCT, X)
+            self._z = self._z + dz
+
+    def _predicted_outputs(self) -> np.ndarray:
+        """``C z + D u + c_y`` of the current model, shape (..., ny)."""
+        y = self._z @ self._CzT + self._cy
+        if self._has_D:
+            y = y + self._u @ self._DT
+        return y
 
     # --- the two steps ---------------------------------------------------------------------
 

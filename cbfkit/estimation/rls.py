@@ -78,3 +78,21 @@ class RecursiveLeastSquares:
         self.P = (self.P - K[..., :, None] * Pphi[..., None, :]) / self.forgetting
         self.samples += 1
         return self.theta
+
+    def update_scalar(self, phi: float, y: float) -> float:
+        """:meth:`update` of a one-parameter regression (p = 1, no batch) on plain floats (the
+        same operations); returns theta."""
+        if self.theta.shape != (1,):
+            raise DimensionError(
+                f"update_scalar is for one parameter without a batch; theta has shape "
+                f"{self.theta.shape}. Fix: use update()."
+            )
+        phi, y = float(phi), float(y)
+        th, P, lam = float(self.theta[0]), float(self.P[0, 0]), self.forgetting
+        Pphi = P * phi
+        K = Pphi / (lam + phi * Pphi)
+        th = th + K * (y - phi * th)
+        self.theta = np.array([th])
+        self.P = np.array([[(P - K * Pphi) / lam]])
+        self.samples += 1
+        return th
