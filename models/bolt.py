@@ -679,14 +679,15 @@ class AdaptiveStiffness:
             if hasattr(user, "set_parameter_std"):
                 user.set_parameter_std({_S.k2: std})
 
-    def _adapt(self) -> None:
+    def _adapt(self) -> bool:
+        """Every ``update_every``: the std to the margin, k2 to the models; True if k2 moved."""
         self._k += 1
         if self._k % self._every:
-            return
+            return False
         st = self.stiffness
         k2, std = st.k2, st.std
         if not (np.isfinite(k2) and np.isfinite(std)):
-            return
+            return False
         # a regression gone astray (a fault, a slack-line storm) never reaches the filter
         # as an absurd stiffness: within a factor 2 of the design value
         k2 = min(max(k2, 0.5 * self._k2_design), 2.0 * self._k2_design)
@@ -703,6 +704,7 @@ class AdaptiveStiffness:
             self._tell_std(std)
         if moved or std != self.history[-1][2]:
             self.history.append((self._k * self.kalman.dt, self.k2, self.std))
+        return moved
 
     def correct(self, y: Any) -> None:
         """Fuse ``y`` in the state estimate and the stiffness regression."""
@@ -714,7 +716,9 @@ class AdaptiveStiffness:
         """:meth:`correct` on plain floats; returns ``(x_hat, w_hat)``."""
         out = self.kalman.correct_floats(y)
         self.stiffness.update(y)
-        self._adapt()
+        if self._adapt():  # the model changed, and with keep="outputs" the estimate too
+            kf = self.kalman
+            return tuple(kf.x_hat.tolist()), tuple(kf.w_hat.tolist())
         return out
 
     def _push(self, k2: float) -> None:

@@ -208,6 +208,8 @@ class RobustMargin:
         uncertain = any(self.parameter_std)
         if last is not None and last[0] is covariance and not uncertain:
             return last[1]
+        if uncertain and self._G is not None:  # one arithmetic with floats()
+            return np.array(self._uncertain_floats(x, u, w, covariance))
         out = self.floor + self.kappa * self.std(x, u, w, covariance)
         if self._G is not None and isinstance(covariance, np.ndarray) and not uncertain:
             if not covariance.flags.writeable:
@@ -224,15 +226,27 @@ class RobustMargin:
             if last is not None and last[0] is covariance:
                 return self._last_floats
             return tuple(self(x, u, w, covariance).tolist())
-        if self._G is None or not isinstance(covariance, np.ndarray):
+        if self._G is None:
             return tuple(self(x, u, w, covariance).tolist())
-        # uncertain parameters: the state part once per covariance, the parameters' per call
+        return self._uncertain_floats(x, u, w, covariance)
+
+    def _uncertain_floats(self, x: Any, u: Any, w: Any, covariance: Any) -> tuple[float, ...]:
+        """The margin with uncertain parameters and constant state gradients, on floats: the
+        state part once per covariance array, the parameters' term per call."""
         sv = self._state_var
         if sv is None or sv[0] is not covariance:
-            S = covariance
+            S = np.asarray(covariance, dtype=float)
+            k = self.n + self.q
+            if S.shape != (k, k):
+                raise DimensionError(
+                    f"covariance must have shape ({k}, {k}) (the error of [x_hat; w_hat]); got "
+                    f"{S.shape}."
+                )
             var = np.einsum("ij,jk,ik->i", self._G, S, self._G).tolist()
             sv = self._state_var = (covariance, var)
-        gp = self._pfn(x, u, w, self._consts_p)
+        gp = self._pfn(
+            [float(v) for v in x], [float(v) for v in u], [float(v) for v in w], self._consts_p
+        )
         sd, npar, kappa, sqrt = self.parameter_std, len(self.uncertain), self.kappa, math.sqrt
         if npar == 1:  # the common case, without the inner loop
             s0 = sd[0]
