@@ -626,11 +626,18 @@ class AdaptiveStiffness:
     every measurement goes to both. Every ``update_every`` seconds the stiffness estimate and
     its standard deviation go to the users: the standard deviation to each ``set_parameter_std``
     (a :class:`cbfkit.estimation.RobustMargin` declared ``uncertain=["k2"]``, which then keeps
-    the rows under that k2 error too), and k2 itself, when it has moved by more than
-    ``tolerance`` (relative) since it was last set, to the Kalman filter's model (re-linearised,
-    its steady-state gain recomputed, nothing re-derived) and to each ``update_params`` (the
-    safety filter, the margin). k2 is kept within a factor 2 of the design value. ``history``
-    records (time [s], k2 [N/m], std [N/m]) at each change.
+    the rows under that k2 error too), and k2 itself to the Kalman filter's model
+    (re-linearised, its steady-state gain recomputed, nothing re-derived; the estimate moved as
+    ``keep`` says, :meth:`cbfkit.estimation.KalmanFilter.set_model`) and to each
+    ``update_params`` (the safety filter, the margin). k2 is kept within a factor 2 of the
+    design value. ``history`` records (time [s], k2 in use [N/m], std [N/m]) at each change.
+
+    The k2 in use moves toward the estimate by at most ``max_step`` (relative) per update (a
+    jump of the model would shake the state estimate), and only by more than the estimate's
+    standard deviation (or ``tolerance``, relative): a move within the estimate's own noise
+    would cost a re-linearisation and a Riccati solve for nothing. The standard deviation sent
+    to the margin is ``hypot(std, k2_estimate - k2_in_use)``, so the rows stay covered for the
+    part of the way not taken.
 
     Before the regression has data the estimate is the design value with the prior's standard
     deviation, so the margin covers the prior uncertainty from the first step; as data comes in,
@@ -692,13 +699,15 @@ class AdaptiveStiffness:
         # as an absurd stiffness: within a factor 2 of the design value
         k2 = min(max(k2, 0.5 * self._k2_design), 2.0 * self._k2_design)
         # the model in use moves toward the estimate by at most max_step per update (a model
-        # jump would shake the state estimate); the margin covers what is left of the way
+        # jump would shake the state estimate), and only by more than the estimate's own std
+        # (or tolerance): the margin covers what is left of the way, so a move within the
+        # noise of the estimate (a re-linearisation and a Riccati solve) is not needed
         step = self._max_step * self.k2
         k2_used = self.k2 + min(max(k2 - self.k2, -step), step)
-        std = math.hypot(std, k2 - k2_used)
-        moved = abs(k2_used - self.k2) > self._tol * self.k2
+        moved = abs(k2_used - self.k2) > max(self._tol * self.k2, std)
         if moved:
             self._push(k2_used)
+        std = math.hypot(std, k2 - self.k2)
         if std != self.std:
             self.std = std
             self._tell_std(std)
