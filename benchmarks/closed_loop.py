@@ -12,6 +12,16 @@ times the simulation records (``traj.solve_time``). ``max_du``: the largest diff
 applied input from the ``interval`` run, relative to max |F_g| (the solvers must agree in
 closed loop too).
 
+**observed** -- the Bolt loop as ``cbfkit run bolt --estimator E`` runs its CBF controller
+(:func:`cbfkit.models.bolt.closed_loop`, the filter, estimator and margin built inside the
+timing, as a user sees it): ``quasi-static`` (the paper's loop: true state, quasi-static wave
+estimate), ``true`` (oracle: true state and wave force), ``kalman`` (sensors, Kalman filter,
+robust margins) and ``kalman`` with ``--k2-error 0.3 --adapt-k2``, on the same sea, 600 s (60 s
+under ``--quick``), the four interleaved round by round. ``x_paper`` is the median over rounds
+of each round's wall time over the ``quasi-static`` run's in the same round (target: <= 2 for
+the observed loops). Alone: ``python -m benchmarks.closed_loop [--quick] [--duration T]
+[--rounds R]`` prints this table.
+
 **batch** -- ``flt.solve_batch(X)`` for N = 1e2 .. 1e6 states: ``interval`` on the Bolt filter
 (states drawn from the closed-loop run after the ramp) and ``closed_form`` on a planar double
 integrator (2 inputs) with one circular-obstacle barrier of relative degree 2 (positions
@@ -32,6 +42,14 @@ from ._cases import RAMP_S, bolt_filter, bolt_sea, bolt_trajectory
 from ._common import Config, Report, Table, interleaved, log, repeat_wall
 
 TARGET_WALL_S = 5.0
+TARGET_X_PAPER = 2.0
+#: (label, --estimator, --k2-error, --adapt-k2) of the observed-loop rows
+OBSERVED = (
+    ("quasi-static (paper)", "quasi-static", 0.0, False),
+    ("true (oracle)", "true", 0.0, False),
+    ("kalman", "kalman", 0.0, False),
+    ("kalman, k2 +30 %, --adapt-k2", "kalman", 0.3, True),
+)
 TARGET_BATCH_NS = 50.0
 SIZES = (100, 1_000, 10_000, 100_000, 1_000_000)
 
@@ -107,6 +125,63 @@ def _bolt_rows(cfg: Config) -> list[dict[str, Any]]:
                 if name != "nominal"
                 else float("nan"),
                 "target_met": (600.0 / thr <= TARGET_WALL_S) if name == "interval" else "",
+            }
+        )
+    return rows
+
+
+def _observed_rows(
+    cfg: Config, duration: float | None = None, rounds: int | None = None
+) -> list[dict[str, Any]]:
+    from dataclasses import replace
+
+    from cbfkit.models import bolt
+
+    duration = cfg.size(60.0, 600.0) if duration is None else duration
+    rounds = 3 if rounds is None else rounds
+    dt = 1e-3
+    p = bolt.Params()
+    sea = bolt_sea(duration, dt)
+    trajs: dict[str, Any] = {}
+
+    def runner(label: str, estimator: str, k2_error: float, adapt: bool):
+        pc = replace(p, k2=p.k2 * (1.0 + k2_error))
+
+        def go() -> None:
+            trajs[label] = bolt.closed_loop(estimator, p, pc, sea, duration, dt, adapt_k2=adapt)
+
+        return go
+
+    log(f"closed_loop: Bolt observed loops, {duration:g} s at 1 kHz, {rounds} rounds")
+    walls = repeat_wall({o[0]: runner(*o) for o in OBSERVED}, rounds=rounds, warmup=0)
+    paper = walls[OBSERVED[0][0]].ns
+    k0 = round(min(RAMP_S, 0.5 * duration) / dt)
+    rows = []
+    for label, estimator, k2_error, adapt in OBSERVED:
+        w = walls[label].ns / 1e9
+        tr = trajs[label][0]
+        st = tr.solve_time * 1e6
+        ratio = float(np.median(walls[label].ns / paper))
+        Fm = bolt.mooring_force(tr.x[k0:-1], p)
+        viol = np.maximum(p.F_min - Fm, 0.0) + np.maximum(Fm - p.F_max, 0.0)
+        rows.append(
+            {
+                "loop": label,
+                "estimator": estimator,
+                "k2_error": k2_error,
+                "adapt_k2": adapt,
+                "sim_s": duration,
+                "runs": w.size,
+                "wall_median_s": float(np.median(w)),
+                "wall_min_s": float(w.min()),
+                "wall_max_s": float(w.max()),
+                "x_paper": ratio,
+                "x_paper_rounds": " ".join(f"{v:.2f}" for v in walls[label].ns / paper),
+                "step_median_us": float(np.median(st)),
+                "step_p95_us": float(np.percentile(st, 95)),
+                "outside_fraction": float(np.mean(viol > 0.0)),
+                "max_violation_kN": float(viol.max()) / 1e3,
+                "target_met": ratio <= TARGET_X_PAPER if estimator != "quasi-static" else "",
             }
         )
     return rows
@@ -198,6 +273,9 @@ def run(cfg: Config) -> Report:
     t0 = time.perf_counter()
     bolt_rows = _bolt_rows(cfg)
     log(f"  closed loop: {time.perf_counter() - t0:.1f} s")
+    t0 = time.perf_counter()
+    observed_rows = _observed_rows(cfg)
+    log(f"  observed loops: {time.perf_counter() - t0:.1f} s")
     batch_rows = _batch_rows(cfg)
     tables = [
         Table(
@@ -232,6 +310,31 @@ def run(cfg: Config) -> Report:
             ],
         ),
         Table(
+            "observed",
+            "The Bolt loop with sensors and estimator against the paper's loop",
+            observed_rows,
+            about=(
+                "bolt.closed_loop as `cbfkit run bolt --estimator E` runs it (construction "
+                "included), interleaved round by round; `x_paper` = median over rounds of the "
+                "wall time over the quasi-static loop's in the same round. Target: <= "
+                f"{TARGET_X_PAPER:g} for the observed loops."
+            ),
+            md=(
+                "loop",
+                "sim_s",
+                "runs",
+                "wall_median_s",
+                "wall_min_s",
+                "wall_max_s",
+                "x_paper",
+                "x_paper_rounds",
+                "step_median_us",
+                "step_p95_us",
+                "outside_fraction",
+                "max_violation_kN",
+            ),
+        ),
+        Table(
             "batch",
             "solve_batch: time per state against batch size [ns]",
             batch_rows,
@@ -255,3 +358,34 @@ def run(cfg: Config) -> Report:
         ),
     ]
     return Report("closed_loop", "Suite closed_loop: throughput", tables)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m benchmarks.closed_loop``: the observed-loop table alone, printed."""
+    import argparse
+    import os
+    import sys
+    from pathlib import Path
+
+    from ._common import loadavg
+
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.closed_loop", description=main.__doc__)
+    ap.add_argument("--quick", action="store_true", help="60 s runs instead of 600 s")
+    ap.add_argument("--duration", type=float, default=None, help="simulated time [s]")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds")
+    args = ap.parse_args(argv)
+    cfg = Config(quick=args.quick, out=Path(os.devnull), command=" ".join(sys.argv))
+    load = loadavg()
+    rows = _observed_rows(cfg, args.duration, args.rounds)
+    cols = ("loop", "wall_median_s", "x_paper", "x_paper_rounds", "step_median_us")
+    print(f"load average at start: {load}")
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    for r in rows:
+        cells = [f"{r[c]:.3g}" if isinstance(r[c], float) else str(r[c]) for c in cols]
+        print("| " + " | ".join(cells) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

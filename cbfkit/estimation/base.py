@@ -7,6 +7,14 @@ from them, and then hands it ``u_k`` (:meth:`Estimator.predict`), which moves th
 ``t_{k+1}``. An estimator never sees the true state nor the true disturbance.
 
 Any object with these members works (a structural protocol, no base class to inherit).
+
+**The float path (optional).** An estimator may also offer ``correct_floats(y)``, returning
+``(x_hat, w_hat)`` as tuples of floats, and ``predict_floats(u)``, taking a list of m floats: the
+same arithmetic as ``correct`` / ``predict`` on plain Python floats. :func:`cbfkit.simulate` then
+runs the step without arrays (with a filter that has a fused observed step,
+:func:`cbfkit.filter.fastpath.observed_step`), as it does for a measurement function with a
+``floats(t, x, w)`` method and a margin with a ``floats(x, u, w, covariance)`` method.
+:class:`~cbfkit.estimation.KalmanFilter` and :class:`~cbfkit.estimation.RobustMargin` have them.
 """
 
 from __future__ import annotations

@@ -18,7 +18,12 @@ and disturbance (``y_k = measurement(t_k, x_k, w_k)``), the estimator fuses ``y_
 ``w``; with ``margin=`` each barrier row is tightened by ``margin(x_hat, u_prev, w_hat,
 covariance)``), and the estimator is moved on with the applied input
 (:meth:`~cbfkit.estimation.Estimator.predict`). The :class:`Trajectory` then records ``x_hat``,
-``w_hat``, the measurements ``y`` and the margins beside the true ``x`` and ``w``.
+``w_hat``, the measurements ``y`` and the margins beside the true ``x`` and ``w``. When the
+estimator, the margin and the sensors offer methods on plain floats (``correct_floats`` /
+``predict_floats``, ``floats``; :mod:`cbfkit.estimation.base`) and the filter has a fused observed
+step (one input, ``solver="interval"``, :func:`cbfkit.filter.fastpath.observed_step`), a step
+runs on plain floats with the same results; a filter with ``disturbance="known"`` without an
+observer takes the same fused step with the true ``w``.
 
 For a :class:`~cbfkit.ControlAffineSystem` plant the Runge-Kutta step is generated code (fully
 unrolled, on plain floats; :func:`cbfkit.codegen.compile_rk_step`), so a step of a small plant
