@@ -16,7 +16,7 @@ closed loop too).
 (:func:`cbfkit.models.bolt.closed_loop`, the filter, estimator and margin built inside the
 timing, as a user sees it): ``quasi-static`` (the paper's loop: true state, quasi-static wave
 estimate), ``true`` (oracle: true state and wave force), ``kalman`` (sensors, Kalman filter,
-robust margins) and ``kalman`` with ``--k2-error 0.3 --adapt-k2``, on the same sea, 600 s (60 s
+robust margins) and ``kalman`` with ``--k2-error 0.3 --adapt-k2``, on the same sea, 600 s (30 s
 under ``--quick``), the four interleaved round by round. ``x_paper`` is the median over rounds
 of each round's wall time over the ``quasi-static`` run's in the same round (target: <= 2 for
 the observed loops). Alone: ``python -m benchmarks.closed_loop [--quick] [--duration T]
@@ -137,7 +137,7 @@ def _observed_rows(
 
     from cbfkit.models import bolt
 
-    duration = cfg.size(60.0, 600.0) if duration is None else duration
+    duration = cfg.size(30.0, 600.0) if duration is None else duration
     rounds = 3 if rounds is None else rounds
     dt = 1e-3
     p = bolt.Params()
@@ -370,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     from ._common import loadavg
 
     ap = argparse.ArgumentParser(prog="python -m benchmarks.closed_loop", description=main.__doc__)
-    ap.add_argument("--quick", action="store_true", help="60 s runs instead of 600 s")
+    ap.add_argument("--quick", action="store_true", help="30 s runs instead of 600 s")
     ap.add_argument("--duration", type=float, default=None, help="simulated time [s]")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds")
     args = ap.parse_args(argv)
