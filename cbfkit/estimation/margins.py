@@ -233,6 +233,8 @@ class RobustMargin:
     def _uncertain_floats(self, x: Any, u: Any, w: Any, covariance: Any) -> tuple[float, ...]:
         """The margin with uncertain parameters and constant state gradients, on floats: the
         state part once per covariance array, the parameters' term per call."""
+        G = self._G
+        assert G is not None  # the callers check
         sv = self._state_var
         if sv is None or sv[0] is not covariance:
             S = np.asarray(covariance, dtype=float)
@@ -242,7 +244,7 @@ class RobustMargin:
                     f"covariance must have shape ({k}, {k}) (the error of [x_hat; w_hat]); got "
                     f"{S.shape}."
                 )
-            var = np.einsum("ij,jk,ik->i", self._G, S, self._G).tolist()
+            var = np.einsum("ij,jk,ik->i", G, S, G).tolist()
             sv = self._state_var = (covariance, var)
         gp = self._pfn(
             [float(v) for v in x], [float(v) for v in u], [float(v) for v in w], self._consts_p
