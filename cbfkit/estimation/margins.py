@@ -209,7 +209,8 @@ class RobustMargin:
         if last is not None and last[0] is covariance and not uncertain:
             return last[1]
         if uncertain and self._G is not None:  # one arithmetic with floats()
-            return np.array(self._uncertain_floats(x, u, w, covariance))
+            xs, us, ws = (np.asarray(v, dtype=float).tolist() for v in (x, u, w))
+            return np.array(self._uncertain_floats(xs, us, ws, covariance))
         out = self.floor + self.kappa * self.std(x, u, w, covariance)
         if self._G is not None and isinstance(covariance, np.ndarray) and not uncertain:
             if not covariance.flags.writeable:
@@ -246,9 +247,7 @@ class RobustMargin:
                 )
             var = np.einsum("ij,jk,ik->i", G, S, G).tolist()
             sv = self._state_var = (covariance, var)
-        gp = self._pfn(
-            [float(v) for v in x], [float(v) for v in u], [float(v) for v in w], self._consts_p
-        )
+        gp = self._pfn(x, u, w, self._consts_p)
         sd, npar, kappa, sqrt = self.parameter_std, len(self.uncertain), self.kappa, math.sqrt
         if npar == 1:  # the common case, without the inner loop
             s0 = sd[0]

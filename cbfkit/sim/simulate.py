@@ -39,6 +39,7 @@ import math
 import operator
 import sys
 import time
+from array import array
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -507,7 +508,7 @@ def simulate(
     nst = len(tab.c)
     xs_rec: list[Any] = [tuple(x)]
     rec: list[tuple[Any, ...]] = []
-    obs_rec: list[tuple[Any, ...]] = []
+    obs_rec = _ObservedRecord()
     h = dt / substeps
     bar = _Progress(n_steps, progress)
     clock = time.perf_counter
@@ -534,6 +535,7 @@ def simulate(
         show = bar.enabled
         if observer is not None:
             observe = observer.step
+            obs_put = obs_rec.put
         for k in range(n_steps):
             t = t0 + k * dt
             phase = "disturbance"
@@ -549,7 +551,7 @@ def simulate(
                         f"{exc}",
                         exc,
                     ) from exc
-                obs_rec.append(ob)
+                obs_put(ob)
             else:
                 phase = "controller"
                 c0 = clock()
@@ -878,6 +880,29 @@ class _Observer:
         return mg
 
 
+class _ObservedRecord:
+    """What the observer saw at each step, ``(x_hat, w_hat, y, margin)``, as raw doubles: the
+    values are copied out of their tuples at once (no float objects kept per step)."""
+
+    def __init__(self) -> None:
+        self.arrays = tuple(array("d") for _ in range(4))
+        xh, wh, ys, mg = (a.extend for a in self.arrays)
+
+        def put(ob: tuple[Any, ...]) -> None:
+            xh(ob[0])
+            wh(ob[1])
+            ys(ob[2])
+            mg(ob[3])
+
+        self.put = put
+
+    def rows(self, j: int, width: int, n_rows: int) -> np.ndarray:
+        """Field ``j`` as an (n_rows, width) array."""
+        if not width:
+            return np.zeros((n_rows, 0))
+        return np.frombuffer(self.arrays[j], dtype=float).reshape(n_rows, width).copy()
+
+
 def _flat(rows: Sequence[Sequence[float]], width: int) -> np.ndarray:
     """Rows of equal length as an (N, width) float array, without a per-row conversion."""
     n = len(rows)
@@ -885,7 +910,7 @@ def _flat(rows: Sequence[Sequence[float]], width: int) -> np.ndarray:
     return out.reshape(n, width)
 
 
-def _assemble(xs, rec, t0, dt, plant, controller, obs=(), observer=None) -> Trajectory:
+def _assemble(xs, rec, t0, dt, plant, controller, obs=None, observer=None) -> Trajectory:
     n_done = len(rec)
     n = len(xs[0])
     is_filter = isinstance(controller, SafetyFilter)
@@ -908,17 +933,16 @@ def _assemble(xs, rec, t0, dt, plant, controller, obs=(), observer=None) -> Traj
     if observer is not None:
         est = observer.estimator
         nq = np.asarray(est.w_hat).size
-        ny = len(obs[0][2]) if obs else (observer.ny or 0)
+        ny = observer.ny or 0
         nmg = nb if observer.margin is not None else 0
-        xh, wh, ys, mgs = (list(map(operator.itemgetter(j), obs)) for j in range(4))
+        n_obs = len(obs.arrays[0]) // n
         extra = {
-            "x_hat": _flat(xh, n),
-            "w_hat": _flat(wh, nq),
-            "y": _flat(ys, ny),
-            "margin": _flat(mgs, nmg),
+            "x_hat": obs.rows(0, n, n_obs),
+            "w_hat": obs.rows(1, nq, n_obs),
+            "y": obs.rows(2, ny, n_obs),
+            "margin": obs.rows(3, nmg, n_obs),
             "output_names": tuple(getattr(observer.measurement, "names", ())),
         }
-        n_obs = len(obs)
         if n_obs < n_done:  # a failure after the observer's record: keep rows aligned
             for key in ("x_hat", "w_hat", "y", "margin"):
                 extra[key] = np.vstack(
