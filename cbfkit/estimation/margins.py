@@ -122,9 +122,35 @@ class RobustMargin:
             if self.uncertain
             else None
         )
+        self._mfn: Any = self._margin_function(pgrads, [xs, us, ws]) if self.uncertain else None
+        self._extra: Any = None  # the margin function's per-covariance, per-std inputs
         #: standard deviation of each uncertain parameter [its unit] (0 until set)
         self.parameter_std = [0.0] * len(self.uncertain)
         self.update_params({})
+
+    def _margin_function(self, pgrads: list[sp.Expr], groups: list[list[sp.Symbol]]) -> Any:
+        """``fn(x, u, w, p, extra) -> margins``: the parameter gradients and the margin
+        ``floor_i + kappa sqrt(max(v_i + sum_j (g_ij sigma_j)^2, 0))`` in one generated call,
+        ``extra = (v_0.., sigma_0.., floor_0.., kappa)`` (``v_i`` the state part)."""
+        nb, npar = self.nb, len(self.uncertain)
+        extra = [sp.Dummy(f"e{i}") for i in range(2 * nb + npar + 1)]
+
+        def tail(outs: list[str], names: list[list[str]]) -> list[str]:
+            e = names[4]
+            v, sd, fl, kappa = e[:nb], e[nb : nb + npar], e[nb + npar : 2 * nb + npar], e[-1]
+            lines = []
+            for i in range(nb):
+                terms = "".join(f" + ({outs[i * npar + j]} * {sd[j]}) ** 2" for j in range(npar))
+                lines.append(f"_m{i} = {fl[i]} + {kappa} * math.sqrt(max({v[i]}{terms}, 0.0))")
+            return [*lines, f"return ({''.join(f'_m{i}, ' for i in range(nb))})"]
+
+        return codegen.compile_scalar(
+            pgrads,
+            [*groups, self._params, extra],
+            name="row_parameter_margin",
+            constant=3,
+            tail=tail,
+        )
 
     def set_parameter_std(self, std: Mapping[Any, float]) -> None:
         """The standard deviations of uncertain parameters (symbols or names) [their units].
@@ -146,6 +172,7 @@ class RobustMargin:
                     f"the standard deviation of {key} must be finite and >= 0; got {value!r}."
                 )
             self.parameter_std[self.uncertain.index(sym)] = v
+        self._extra = None
 
     @classmethod
     def for_filter(
@@ -161,6 +188,8 @@ class RobustMargin:
         values = [self.system.params[s] for s in self._params]
         self._consts = self._fn.prepare(values)
         self._consts_p = self._pfn.prepare(values) if self._pfn is not None else None
+        self._consts_m = self._mfn.prepare(values) if self._mfn is not None else None
+        self._extra = None
         self._G: np.ndarray | None = None
         self._last: tuple[Any, np.ndarray] | None = None
         self._last_floats: tuple[float, ...] = ()
@@ -247,22 +276,10 @@ class RobustMargin:
                 )
             var = np.einsum("ij,jk,ik->i", G, S, G).tolist()
             sv = self._state_var = (covariance, var)
-        gp = self._pfn(x, u, w, self._consts_p)
-        sd, npar, kappa, sqrt = self.parameter_std, len(self.uncertain), self.kappa, math.sqrt
-        if npar == 1:  # the common case, without the inner loop
-            s0 = sd[0]
-            return tuple(
-                [
-                    fl + kappa * sqrt(max(v + (g * s0) ** 2, 0.0))
-                    for fl, v, g in zip(self._floor, sv[1], gp, strict=True)
-                ]
-            )
-        out = []
-        for i, (fl, v) in enumerate(zip(self._floor, sv[1], strict=True)):
-            for j in range(npar):
-                v += (gp[i * npar + j] * sd[j]) ** 2
-            out.append(fl + kappa * sqrt(max(v, 0.0)))
-        return tuple(out)
+            self._extra = None
+        if self._extra is None:
+            self._extra = (*sv[1], *self.parameter_std, *self._floor, self.kappa)
+        return self._mfn(x, u, w, self._consts_m, self._extra)
 
     def __repr__(self) -> str:
         names = ", ".join(b.name for b in self.barriers)
