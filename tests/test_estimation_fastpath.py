@@ -311,3 +311,20 @@ def test_unused_scalar_model_is_a_linear_model():  # the float kernels on a plai
         a.predict([0.5])
         b.predict_floats([0.5])
     assert np.array_equal(a.x_hat, b.x_hat) and b.w_hat.shape == (0,)
+
+
+def test_kalman_kernels_against_the_matrix_form(rng):
+    # the generated step against the textbook products (numpy), over a long sequence
+    kf = bolt.kalman_estimator(P)
+    K, C, Ad = kf.gain, kf._Cz, kf._Ad
+    Bd = kf._BdT.T
+    z = kf.z
+    for _ in range(5000):
+        y = (np.array([0.05, 0.0, 25e3, 0.0]) + rng.normal(0, [0.1, 0.5, 5e3, 1])).tolist()
+        u = [rng.normal(0, 3e4)]
+        z = z + K @ (np.array(y) - C @ z)
+        kf.correct_floats(y)
+        assert np.allclose(kf.z, z, rtol=1e-12, atol=1e-12 * np.abs(z).max())
+        z = Ad @ z + Bd @ np.array(u)
+        kf.predict_floats(u)
+    assert np.allclose(kf.z, z, rtol=1e-12, atol=1e-12 * np.abs(z).max())
