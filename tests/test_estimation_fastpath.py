@@ -145,6 +145,8 @@ def test_kalman_float_methods_equal_the_array_ones(rng):
     assert np.array_equal(a.covariance, b.covariance)
     with pytest.raises(cbfkit.DimensionError, match=r"u must have 1 entries; got \[1.0, 2.0\]"):
         b.predict_floats([1.0, 2.0])
+    with pytest.raises(cbfkit.DimensionError, match=r"y must have 4 entries; got \[1.0\]"):
+        b.correct_floats([1.0])
 
 
 def test_set_model_keeping_the_outputs():

@@ -403,8 +403,10 @@ class KalmanFilter:
 
         With the steady-state gain and no batch it runs generated straight-line code (the same
         operations as :meth:`correct`, summed row by row; :mod:`cbfkit.estimation.floats`),
-        else :meth:`correct` itself. The caller checks ``y`` (ny finite numbers).
+        else :meth:`correct` itself. The caller checks that ``y`` is finite.
         """
+        if len(y) != self.ny:
+            raise DimensionError(f"y must have {self.ny} entries; got {list(y)}.")
         if self._pending is not None:  # the last predict and this correct in one call
             z, w = self._predict_correct_fn(self._zl, self._pending, y)
             self._pending = None

@@ -743,7 +743,8 @@ class _Observer:
             self._no_slack = (0.0,) * nb
             self._zero_margin = (0.0,) * nb
             self._u_floats: list[float] = [0.0] * controller.m
-            self._margin_floats = getattr(margin, "floats", None)
+            mf = getattr(margin, "floats", None)
+            self._margin_floats = mf if callable(mf) else None
             self._margin_checked: Any = None
             self.step = self._float_step_function()
 
@@ -810,6 +811,7 @@ class _Observer:
         assert fused is not None
         correct, predict = est.correct_floats, est.predict_floats
         measure = getattr(self.measurement, "floats", None)
+        measure = measure if callable(measure) else None
         zero, no_slack, has_margin = self._zero_margin, self._no_slack, self.margin is not None
         margin = self._margin
         isfinite = math.isfinite
