@@ -11,14 +11,28 @@ compare every metric), and they follow any change of ``bolt.run``. Only the wall
 figures differ: ``solve_time`` is the batched call's time per member, ``wall_time_s`` the
 loop's time per member.
 
+**The Kalman loop** (``estimator="kalman"``, the default of ``cbfkit run bolt``) batches too:
+the CBF members are observed members of the batch (:class:`cbfkit.sim.batch.BatchObserver`).
+Their sensors (:class:`_Sensors`) are the cells' :class:`~cbfkit.models.bolt.Sensors`
+vectorised, each cell drawing its noise from its own generator in the same blocks as a single
+run, so each cell sees the same noise stream; the steady-state Kalman filter of each cell
+(:class:`_Kalman`) is the one ``bolt.kalman_estimator`` builds, its matrices stacked over the
+members (each cell's own wave-force model, hence its own gain); each row's robust margin is
+the cell's :class:`~cbfkit.estimation.RobustMargin` (constant for the Bolt's linear rows).
+With ``adapt_k2`` every member adapts its own stiffness (:class:`_Adaptive`): the
+:class:`~cbfkit.models.bolt.StiffnessEstimator` regression batched (one recursive least
+squares per member), and at each update the member's Kalman model re-linearised and its gain
+recomputed, its margin recomputed, and its k2 handed to the filter's rows as a per-member
+parameter (``BatchObserver``'s ``filter_params``: the rows are evaluated with one k2 per
+member), exactly when :class:`~cbfkit.models.bolt.AdaptiveStiffness` does it.
+
 Which cells batch: those whose options this runner knows (the Bolt scenario's, and
-``m1_error`` for :data:`added_mass`), with ``estimator`` ``quasi-static`` (the paper's) or
-``true`` (the oracle), no ``adapt_k2`` and an exact solver (``auto`` picks ``interval``). The
-Kalman loop (sensors, estimator, robust margins), adaptation, QP backends and any option the
-scenario gains later run by ``bolt.run`` one at a time, as does a cell whose run asks for a
-simulation the batch did not make. Memory: a member keeps its states, inputs, disturbance and
-statuses (57 bytes a step) and a cell its sea record, so a task takes at most
-:data:`TASK_MEMORY` bytes' worth of cells; each cell's records go once its metrics are out.
+``m1_error`` for :data:`added_mass`), with an exact solver (``auto`` picks ``interval``).
+QP backends and any option the scenario gains later run by ``bolt.run`` one at a time, as does
+a cell whose run asks for a simulation the batch did not make. Memory: a member keeps its
+states, inputs, statuses (and an observed member its estimates), a cell its sea record, so a
+task takes at most :data:`TASK_MEMORY` bytes' worth of cells; each cell's records go once its
+metrics are out.
 
 :data:`added_mass` is the Bolt with an added-mass error, for the paper's robustness claim: the
 plant's m1 is ``(1 + m1_error)`` times Table 1's, the controller's is not (the paper's filter
@@ -62,14 +76,17 @@ _HANDLED = frozenset(
         "kappa",
     }
 )
-#: The CBF loops batched: the paper's (true state, quasi-static wave estimate) and the oracle
-#: (true state and wave force). The Kalman loop (sensors, estimator, margins) runs by
-#: ``bolt.run``.
+#: The CBF loops with the true state: the paper's (quasi-static wave estimate) and the oracle
+#: (true wave force); the added-mass scenario runs only these.
 _ESTIMATORS = frozenset({"quasi-static", "true"})
+#: Every CBF loop of the Bolt: those and the Kalman loop (sensors, estimator, margins).
+_ALL_ESTIMATORS = _ESTIMATORS | {"kalman"}
 _EXACT_SOLVERS = frozenset({"auto", "interval"})
-#: Bytes per simulated step and cell: two members of x (4 numbers), u, u_nominal, w (8 B each)
-#: and a status byte, the held force of both members, and the sea record (t, eta, force).
-_BYTES_PER_STEP = 2 * (7 * 8 + 1) + 2 * 8 + 3 * 8
+#: Bytes per simulated step and cell: two members of x (4 numbers), u, u_nominal (8 B each)
+#: and a status byte, the force record of both members, and the sea record (t, eta, force);
+#: the Kalman loop's CBF member adds x_hat and w_hat (5 numbers).
+_BYTES_PER_STEP = 2 * (6 * 8 + 1) + 2 * 8 + 3 * 8
+_KALMAN_BYTES_PER_STEP = 5 * 8
 
 
 class BoltBatch:
@@ -78,24 +95,29 @@ class BoltBatch:
     Args:
         extra: Options beyond the Bolt scenario's that the cells may carry (``m1_error`` for
             :data:`added_mass`).
+        estimators: The CBF loops batched (the Kalman loop and adaptation among them).
     """
 
-    def __init__(self, extra: Sequence[str] = ()) -> None:
+    def __init__(
+        self, extra: Sequence[str] = (), estimators: frozenset[str] = _ALL_ESTIMATORS
+    ) -> None:
         self.handled = _HANDLED | set(extra)
+        self.estimators = estimators
 
     def supports(self, options: Mapping[str, Any]) -> bool:
         """True if the batched loop reproduces ``bolt.run(**options)``."""
         return (
             set(options) <= self.handled
             and options.get("solver", "auto") in _EXACT_SOLVERS
-            and options.get("estimator") in _ESTIMATORS
-            and not options.get("adapt_k2", False)
+            and options.get("estimator") in self.estimators
+            and (not options.get("adapt_k2", False) or options.get("estimator") == "kalman")
         )
 
     def max_cells(self, options: Mapping[str, Any]) -> int:
         """How many cells of these options fit in :data:`TASK_MEMORY`."""
         steps = round(float(options["duration"]) / float(options["dt"])) + 1
-        return max(1, int(TASK_MEMORY // (_BYTES_PER_STEP * steps)))
+        per = _BYTES_PER_STEP + (_KALMAN_BYTES_PER_STEP if options["estimator"] == "kalman" else 0)
+        return max(1, int(TASK_MEMORY // (per * steps)))
 
     def __call__(self, cells: Sequence[Mapping[str, Any]]) -> list[CellMetrics | None]:
         """Run ``cells`` (full option sets of the Bolt scenario); None for those not supported."""
@@ -103,7 +125,7 @@ class BoltBatch:
         groups: dict[tuple[Any, ...], list[int]] = {}
         for i, c in enumerate(cells):
             if self.supports(c):
-                key = (c["duration"], c["dt"], c["solver"], c["estimator"], c["k2_error"])
+                key = tuple(c[k] for k in _GROUP_KEYS)
                 groups.setdefault(key, []).append(i)
         for members in groups.values():
             for i, report in zip(members, _run_group([cells[i] for i in members]), strict=True):
@@ -111,6 +133,9 @@ class BoltBatch:
                     out[i] = CellMetrics(report.metrics, tuple(report.trajectories), batched=True)
         return out
 
+
+#: Options the cells of one batched loop share (the others vary per member).
+_GROUP_KEYS = ("duration", "dt", "solver", "estimator", "k2_error", "adapt_k2", "noise", "kappa")
 
 run_batch = BoltBatch()
 
@@ -130,10 +155,10 @@ class _Mismatch(Exception):
 
 
 def _run_group(cells: Sequence[Mapping[str, Any]]) -> list[cbfkit.Report | None]:
-    """Cells that share duration, dt, solver, estimator and k2 error: one closed loop of
-    2 x len(cells) members (nominal and CBF per cell), then ``bolt.run`` of each cell with its
-    two simulations served from the batch (:func:`_replay`); None for a cell whose run asked
-    for a simulation the batch did not make (it then runs for real)."""
+    """Cells that share :data:`_GROUP_KEYS`: one closed loop of 2 x len(cells) members
+    (nominal and CBF per cell), then ``bolt.run`` of each cell with its two simulations served
+    from the batch (:func:`_replay`); None for a cell whose run asked for a simulation the
+    batch did not make (it then runs for real)."""
     from dataclasses import replace
 
     from . import bolt
@@ -156,8 +181,13 @@ def _run_group(cells: Sequence[Mapping[str, Any]]) -> list[cbfkit.Report | None]
         )
         force[:, j] = force[:, B + j] = sea.force
         seas.append(sea)  # served again to bolt.run (_replay)
-    kwargs = {"disturbance": "known"} if estimator == "true" else {}
+    kwargs = {"disturbance": "known"} if estimator != "quasi-static" else {}
     flt = bolt.safety_filter(pc, solver=first["solver"], **kwargs)
+    observers, record, observer = {}, ["x", "u", "u_nominal", "w", "status"], None
+    if estimator == "kalman":
+        observer = _KalmanObserver(cells, plants, pc, flt, dt)
+        observers = {1: observer.batch_observer()}
+        record += ["x_hat", "w_hat"]
     t0 = time.perf_counter()
     batch = cbfkit.simulate_batch(
         bolt.plant(params),
@@ -168,22 +198,30 @@ def _run_group(cells: Sequence[Mapping[str, Any]]) -> list[cbfkit.Report | None]
         disturbance=force,
         params={"m1": np.array([p.m1 for p in plants] * 2)},
         groups=np.repeat([0, 1], B),
-        record=("x", "u", "u_nominal", "w", "status"),
+        observers=observers,
+        record=record,
     )
-    del force
     wall = (time.perf_counter() - t0) / (2 * B)
     out: list[cbfkit.Report | None] = []
     for j, c in enumerate(cells):
         served = {"nominal": batch.member(j), "cbf": batch.member(B + j)}
         options = {k: v for k, v in c.items() if k != "m1_error"}
+        checks = observer.checks(j) if observer is not None else None
         try:
             report = _replay(
-                served, seas[j], flt, (pc, first["solver"], kwargs), plants[j], wall, options
+                served,
+                seas[j],
+                flt,
+                (pc, first["solver"], kwargs),
+                plants[j],
+                wall,
+                options,
+                checks,
             )
         except _Mismatch:
             report = None
         out.append(report)
-        seas[j] = None  # a cell's records go as soon as its metrics are out
+        seas[j] = served = None  # type: ignore[assignment]  # a cell's records go now
     return out
 
 
@@ -195,6 +233,7 @@ def _replay(
     plant_params: Any,
     wall: float,
     options: Mapping[str, Any],
+    observed: _CellChecks | None = None,
 ) -> cbfkit.Report:
     """``bolt.run(**options)`` (plant ``plant_params``) with its simulations served from the
     batch: the run's own code computes every metric, so they are its metrics by construction.
@@ -202,9 +241,10 @@ def _replay(
     While it runs, ``waves.irregular_sea`` returns the cell's sea for the arguments it was
     made with, ``bolt.safety_filter`` the batch's filter for the arguments it was built with,
     and ``cbfkit.simulate`` the member that the batch simulated for the same plant,
-    controller, start, duration and disturbance record; any other call raises
+    controller, start, duration and disturbance record (and, for the Kalman loop, sensors,
+    estimator and margin as the batch had them: ``observed``); any other call raises
     :class:`_Mismatch` (the cell then runs for real). A worker runs one task at a time in one
-    thread, so the two names are swapped for that call only.
+    thread, so the names are swapped for that call only.
     """
     from dataclasses import replace
 
@@ -232,6 +272,9 @@ def _replay(
     def simulate(plant: Any, controller: Any, x0: Any, t_final: float, dt: float, **kw: Any):
         name = "cbf" if controller is flt else "nominal"
         tr = served[name]
+        loop: dict[str, Any] = {
+            k: kw.pop(k) for k in ("measurement", "estimator", "margin") if k in kw
+        }
         same = (
             set(kw) <= {"disturbance"}
             and (name == "cbf" or not isinstance(controller, cbfkit.SafetyFilter))
@@ -240,6 +283,8 @@ def _replay(
             and round(t_final / dt) == tr.u.shape[0]
             and dt == tr.dt
             and np.array_equal(np.asarray(kw.get("disturbance"))[: tr.w.shape[0]], tr.w[:, 0])
+            and (name == "cbf" or not loop)
+            and (not loop if observed is None or name == "nominal" else observed.serve(loop))
         )
         if not same:
             raise _Mismatch(f"simulate(..., {controller!r}, ...) is not a member of the batch")
@@ -255,6 +300,336 @@ def _replay(
     if "wall_time_s" in report.metrics.get("cbf", {}):  # the batch's time per member
         report.metrics["cbf"]["wall_time_s"] = wall
     return report
+
+
+# --- the Kalman loop, batched ------------------------------------------------------------------
+
+
+def _noise_block(sensors: Any) -> np.ndarray:
+    """The next block of ``sensors``' noise, as :meth:`bolt.Sensors._draw` draws it (one
+    generator call per block), so that a batched cell sees the single run's stream."""
+    return sensors._rng.standard_normal((sensors._BLOCK, 4)) * sensors._sigma
+
+
+class _Sensors:
+    """The cells' :class:`bolt.Sensors`, vectorised: ``(t, X (b, 4), W (b, 1)) -> Y (b, 4)``
+    with the arithmetic of ``Sensors.__call__`` and each cell's own noise stream."""
+
+    def __init__(self, sensors: Sequence[Any]) -> None:
+        self.sensors = list(sensors)
+        ps = [s.params for s in sensors]
+        self.k2, self.d1, self.k1, self.m1 = (
+            np.array([getattr(p, name) for p in ps]) for name in ("k2", "d1", "k1", "m1")
+        )
+        self.block_size = int(sensors[0]._BLOCK)
+        self._block = np.zeros((0, len(sensors), 4))
+        self._i = 0
+
+    def __call__(self, t: float, X: np.ndarray, W: np.ndarray) -> np.ndarray:
+        if self._i >= len(self._block):  # every cell's next block, as its single run draws it
+            self._block = np.stack([_noise_block(s) for s in self.sensors], axis=1)
+            self._i = 0
+        noise = self._block[self._i]
+        self._i += 1
+        x1, x2, x3, x4 = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
+        F_m = np.maximum(self.k2 * (x1 - x2), 0.0)
+        a1 = (W[:, 0] - self.d1 * x3 - self.k1 * x1 - F_m) / self.m1
+        Y = np.empty((len(F_m), 4))
+        Y[:, 0], Y[:, 1], Y[:, 2], Y[:, 3] = x2, x4, F_m, a1
+        Y += noise
+        return Y
+
+
+def _matrices(kf: Any) -> dict[str, np.ndarray]:
+    """A steady-state :class:`~cbfkit.estimation.KalmanFilter`'s step matrices (the arrays its
+    ``correct`` and ``predict`` multiply by) and its corrected covariance of [x_hat; w_hat]."""
+    zero = np.zeros
+    return {
+        "AdT": kf._AdT,
+        "BdT": kf._BdT,
+        "bd": kf._bd if kf._has_bd else zero(kf.nz),
+        "CzT": kf._CzT,
+        "DT": kf._DT if kf._has_D else zero(kf._DT.shape),
+        "cy": kf._cy if kf._has_cy else zero(kf.ny),
+        "KT": kf._KT,
+        "HwT": np.ascontiguousarray(kf._Hw.T),
+        "cov": kf._cov_corr,
+    }
+
+
+class _Kalman:
+    """Steady-state Kalman filters of b members, one step for all: ``correct(Y)``,
+    ``predict(U)``, ``x_hat``, ``w_hat``, ``covariance`` with one row per member. The matrices
+    of member i are those of ``filters[i]`` (stacked; one product per member, in the order of
+    :class:`~cbfkit.estimation.KalmanFilter`'s step), and :meth:`load` replaces them (a new
+    model after an adapted stiffness)."""
+
+    def __init__(self, filters: Sequence[Any]) -> None:
+        kf = filters[0]
+        self.n, self.q, self.dt = kf.n, kf.q, kf.dt
+        self.z = np.stack([f.z for f in filters])
+        mats = [_matrices(f) for f in filters]
+        self.m = {k: np.stack([mt[k] for mt in mats]) for k in mats[0]}
+        self.has_bd = bool(np.any(self.m["bd"]))
+        self.has_D = bool(np.any(self.m["DT"]))
+        self.has_cy = bool(np.any(self.m["cy"]))
+        self._u = np.zeros((len(filters), self.m["BdT"].shape[1]))
+
+    def load(self, i: int, kf: Any) -> None:
+        """Member ``i`` takes the matrices of ``kf`` (same sizes), keeping its estimate."""
+        for k, v in _matrices(kf).items():
+            self.m[k][i] = v
+        self.has_bd = self.has_bd or bool(np.any(self.m["bd"][i]))
+        self.has_D = self.has_D or bool(np.any(self.m["DT"][i]))
+        self.has_cy = self.has_cy or bool(np.any(self.m["cy"][i]))
+
+    @staticmethod
+    def _mul(v: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """Row i of ``v`` times ``M[i]`` (or ``M``): one vector-matrix product per member,
+        the arithmetic of the single filter's ``z @ M``."""
+        return np.matmul(v[:, None, :], M)[:, 0, :]
+
+    def correct(self, Y: np.ndarray) -> None:
+        r = Y - self._mul(self.z, self.m["CzT"])
+        if self.has_D:
+            r -= self._mul(self._u, self.m["DT"])
+        if self.has_cy:
+            r -= self.m["cy"]
+        self.z = self.z + self._mul(r, self.m["KT"])
+
+    def predict(self, U: np.ndarray) -> None:
+        self._u = U
+        z = self._mul(self.z, self.m["AdT"])
+        z += self._mul(U, self.m["BdT"])
+        if self.has_bd:
+            z += self.m["bd"]
+        self.z = z
+
+    @property
+    def x_hat(self) -> np.ndarray:
+        return self.z[:, : self.n].copy()
+
+    @property
+    def w_hat(self) -> np.ndarray:
+        return self._mul(self.z[:, self.n :], self.m["HwT"])
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.m["cov"]
+
+
+class _Stiffness:
+    """b :class:`bolt.StiffnessEstimator` regressions at once (the same band-pass filters, one
+    recursive least squares per member), updated as ``StiffnessEstimator.update`` does."""
+
+    def __init__(self, estimators: Sequence[Any]) -> None:
+        from cbfkit.estimation import RecursiveLeastSquares
+
+        e = estimators[0]
+        self.Ad, self.Bd = e._Ad, e._Bd
+        self.AdT, self.BdT, self.CT = e._AdT, e._BdT, e._CT
+        self.settle, self.decimate = e._settle, e.decimate
+        self.rls = RecursiveLeastSquares(
+            np.stack([s._rls.theta for s in estimators]), forgetting=e._rls.forgetting
+        )
+        self.rls.P = np.stack([s._rls.P for s in estimators])
+        self.s = np.zeros((len(estimators), self.Ad.shape[0]))
+        self.count = 0
+
+    @property
+    def k2(self) -> np.ndarray:
+        return self.rls.theta[:, 0]
+
+    def update(self, Y: np.ndarray) -> np.ndarray:
+        V = np.ascontiguousarray(Y[:, [2, 0, 3]])  # (F_m, x2, a1), the single update's order
+        mul = _Kalman._mul  # per member, the single update's vector-matrix products
+        if self.count == 0:  # each starts at rest on its first sample
+            eye = np.eye(self.Ad.shape[0])
+            self.s = np.stack([np.linalg.solve(eye - self.Ad, self.Bd @ v) for v in V])
+        self.s = mul(self.s, self.AdT) + mul(V, self.BdT)
+        self.count += 1
+        if self.count >= self.settle and self.count % self.decimate == 0:
+            F = mul(self.s, self.CT)
+            self.rls.update((F[:, 2] - F[:, 1])[:, None], F[:, 0])
+        return self.k2
+
+
+class _Adaptive:
+    """b :class:`bolt.AdaptiveStiffness` at once: the Kalman filters and the stiffness
+    regressions of the members, and at each update (the same steps, the same clipping) each
+    member's new k2 pushed to its Kalman model, its margin and its rows (``filter_params``)."""
+
+    def __init__(
+        self,
+        kalman: _Kalman,
+        stiffness: _Stiffness,
+        template: Any,
+        scratch: Sequence[Any],
+        margins: _Margins,
+    ) -> None:
+        from . import bolt
+
+        self.kalman, self.stiffness, self.margins = kalman, stiffness, margins
+        self.scratch = list(scratch)  # per member, a KalmanFilter to compute new gains with
+        self.lin = template.lin
+        self.every, self.warm = template._every, template._warm
+        self.design = template._k2_design
+        self.k = 0
+        b = len(scratch)
+        self.k2 = np.full(b, float(template.k2))
+        self.history: list[list[tuple[float, float]]] = [
+            [(0.0, float(template.k2))] for _ in range(b)
+        ]
+        self.filter_params = {str(bolt.symbols.k2): self.k2}
+        self.n, self.q = kalman.n, kalman.q
+
+    def correct(self, Y: np.ndarray) -> None:
+        from . import bolt
+
+        self.kalman.correct(Y)
+        k2 = self.stiffness.update(Y)
+        self.k += 1
+        if self.k >= self.warm and self.k % self.every == 0:
+            lo, hi = 0.5 * self.design, 2.0 * self.design
+            for i in np.flatnonzero(np.isfinite(k2)).tolist():
+                v = min(max(float(k2[i]), lo), hi)
+                self.lin.update_params({bolt.symbols.k2: v})
+                self.scratch[i].set_model(self.lin.at(np.zeros(4)))
+                self.kalman.load(i, self.scratch[i])
+                self.k2[i] = v
+                self.margins.update(i, v, self.kalman.m["cov"][i])
+                self.history[i].append((self.k * self.kalman.dt, v))
+
+    def predict(self, U: np.ndarray) -> None:
+        self.kalman.predict(U)
+
+    @property
+    def x_hat(self) -> np.ndarray:
+        return self.kalman.x_hat
+
+    @property
+    def w_hat(self) -> np.ndarray:
+        return self.kalman.w_hat
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.kalman.covariance
+
+
+class _Margins:
+    """Each member's robust margin: its :class:`~cbfkit.estimation.RobustMargin` at its
+    covariance. The Bolt's rows are linear, so a margin depends on the parameters and the
+    covariance only (``RobustMargin.constant``): one (b, nb) array, rows replaced on update."""
+
+    def __init__(self, margin: Any, covariances: np.ndarray) -> None:
+        if not margin.constant:
+            raise cbfkit.ParameterError(
+                "the batched Kalman loop needs constant row gradients (linear rows)."
+            )
+        self.margin = margin
+        self.values = np.stack([self._at(c) for c in covariances])
+
+    def _at(self, cov: np.ndarray) -> np.ndarray:
+        z = np.zeros
+        return np.asarray(self.margin(z(4), z(1), z(1), cov), dtype=float).copy()
+
+    def update(self, i: int, k2: float, cov: np.ndarray) -> None:
+        from . import bolt
+
+        self.margin.update_params({bolt.symbols.k2: k2})
+        self.values[i] = self._at(cov)
+
+    def __call__(self, X_hat: Any, U_prev: Any, W_hat: Any, covariance: Any) -> np.ndarray:
+        return self.values
+
+
+class _CellChecks:
+    """What the replay of one Kalman cell checks ``bolt.run``'s simulation against (sensors,
+    estimator, margin as the batch had them), and the member's adapted history to hand back."""
+
+    def __init__(self, levels: Any, gain: np.ndarray, kappa: float, history: Any) -> None:
+        self.levels, self.gain, self.kappa, self.history = levels, gain, kappa, history
+
+    def serve(self, loop: Mapping[str, Any]) -> bool:
+        """True if ``loop`` (``simulate``'s measurement, estimator and margin) is the batch's;
+        then an adaptive estimator gets the member's history."""
+        from cbfkit.estimation import KalmanFilter, RobustMargin
+
+        from . import bolt
+
+        if set(loop) != {"measurement", "estimator", "margin"}:
+            return False
+        measurement, estimator, margin = loop["measurement"], loop["estimator"], loop["margin"]
+        kf = estimator.kalman if isinstance(estimator, bolt.AdaptiveStiffness) else estimator
+        ok = (
+            isinstance(measurement, bolt.Sensors)
+            and measurement.noise == self.levels
+            and isinstance(kf, KalmanFilter)
+            and np.array_equal(kf.gain, self.gain)
+            and isinstance(margin, RobustMargin)
+            and margin.kappa == self.kappa
+            and isinstance(estimator, bolt.AdaptiveStiffness) == (self.history is not None)
+        )
+        if ok and self.history is not None:
+            estimator.history = list(self.history)  # what the adapted run recorded
+        return ok
+
+
+class _KalmanObserver:
+    """The Kalman loop of a group of cells: sensors, estimators, margins (and adaptation), as
+    ``bolt.closed_loop`` builds them for each cell."""
+
+    def __init__(
+        self,
+        cells: Sequence[Mapping[str, Any]],
+        plants: Sequence[Any],
+        pc: Any,
+        flt: cbfkit.SafetyFilter,
+        dt: float,
+    ) -> None:
+        from cbfkit.estimation import RobustMargin
+
+        from . import bolt
+
+        first = cells[0]
+        self.levels = bolt.SensorNoise().scaled(first["noise"])
+        self.kappa = float(first["kappa"])
+        built: dict[tuple[float, float], Any] = {}  # one estimator per design sea
+        filters = []
+        for c in cells:
+            key = (c["hs"], c["tp"])
+            if key not in built:
+                built[key] = bolt.kalman_estimator(pc, dt, self.levels, c["hs"], c["tp"])
+            filters.append(built[key])
+        self.gains = [f.gain.copy() for f in filters]
+        self.sensors = _Sensors(
+            [
+                bolt.Sensors(p, self.levels, seed=c["seed"])
+                for p, c in zip(plants, cells, strict=True)
+            ]
+        )
+        self.kalman = _Kalman(filters)
+        self.margins = _Margins(RobustMargin.for_filter(flt, self.kappa), self.kalman.m["cov"])
+        self.estimator: Any = self.kalman
+        self.adaptive: _Adaptive | None = None
+        if first["adapt_k2"]:
+            lin = bolt.linearisation(pc)
+            stiff = [bolt.StiffnessEstimator(pc.k2, dt) for _ in cells]
+            template = bolt.AdaptiveStiffness(filters[0], lin, stiff[0])
+            scratch = [bolt.kalman_estimator(pc, dt, self.levels, c["hs"], c["tp"]) for c in cells]
+            self.adaptive = _Adaptive(
+                self.kalman, _Stiffness(stiff), template, scratch, self.margins
+            )
+            self.estimator = self.adaptive
+
+    def batch_observer(self) -> Any:
+        from cbfkit.sim.batch import BatchObserver
+
+        return BatchObserver(self.sensors, self.estimator, self.margins)
+
+    def checks(self, j: int) -> _CellChecks:
+        history = self.adaptive.history[j] if self.adaptive is not None else None
+        return _CellChecks(self.levels, self.gains[j], self.kappa, history)
 
 
 # --- the added-mass robustness scenario -----------------------------------------------------

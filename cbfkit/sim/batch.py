@@ -11,6 +11,15 @@ The step is the same as :func:`cbfkit.simulate`'s: the input is held over ``[t_k
 disturbance samples are held over each step, and the Runge-Kutta stages are combined in the
 same order, so member i equals the single run of its own initial state, disturbance and
 parameters to rounding.
+
+**With observers** (``observers={j: BatchObserver(...)}``) the members of controller ``j`` run
+the loop of a device, as :func:`cbfkit.simulate` does with ``measurement=`` and
+``estimator=``: at each step the sensors sample the true states, a batched estimator fuses
+the measurements, the controller sees only the estimates (a filter with
+``disturbance="known"`` gets the estimated ``w``, and each row is tightened by the observer's
+margin), and the estimator is moved on with the applied inputs. A batched estimator may also
+hold the filter's parameters per member (an adapted stiffness, say): the rows are then
+evaluated with one value per member.
 """
 
 from __future__ import annotations
@@ -29,10 +38,38 @@ from ..filter.safety_filter import SafetyFilter, Status
 from ..symbolic.systems import ControlAffineSystem
 from .simulate import Tableau, Trajectory, _method
 
-__all__ = ["BatchTrajectory", "simulate_batch"]
+__all__ = ["BatchObserver", "BatchTrajectory", "simulate_batch"]
 
-#: What :func:`simulate_batch` can record, one array per name.
-RECORDABLE = ("x", "u", "u_nominal", "w", "status")
+#: What :func:`simulate_batch` can record, one array per name (the last four for the members
+#: that have an observer only).
+RECORDABLE = ("x", "u", "u_nominal", "w", "status", "x_hat", "w_hat", "y", "margin")
+_OBSERVED = ("x_hat", "w_hat", "y", "margin")
+
+
+@dataclass(frozen=True)
+class BatchObserver:
+    """Sensors, estimator and robust margin of the b members one controller drives.
+
+    Every array has one row per member, in the order of the members (their indices in the
+    batch, ascending).
+
+    Attributes:
+        measurement: ``(t, X (b, n), W (b, q)) -> Y (b, ny)``: the sensors on the true states
+            and disturbances at ``t`` [s].
+        estimator: A batched estimator: ``correct(Y)``, ``predict(U (b, m))``, ``x_hat``
+            (b, n), ``w_hat`` (b, q) and ``covariance`` (e.g. a
+            :class:`~cbfkit.estimation.KalmanFilter` built with ``batch=b``). It may have
+            ``filter_params``: a mapping of the filter's parameters (symbols or names) to (b,)
+            arrays, the values each member's rows use now.
+        margin: ``(X_hat, U_prev, W_hat, covariance) -> (b, nb)``, the tightening of each row
+            [row units] (``U_prev`` is the previous step's input, zeros at the first step), or
+            None.
+    """
+
+    measurement: Callable[[float, np.ndarray, np.ndarray], Any]
+    estimator: Any
+    margin: Callable[..., Any] | None = None
+
 
 _STATUS = np.array(list(Status), dtype=object)
 _CODE = {s: s.value for s in Status}
@@ -50,6 +87,12 @@ class BatchTrajectory:
         w: True disturbances at ``t_k``, shape (N, B, q).
         status: :class:`~cbfkit.Status` codes (``Status.value``), shape (N, B), int8.
         x_final: The last states, shape (B, n) (always kept).
+        observed: The members that have an observer, ascending, shape (B_o,); the observer
+            fields below have one column per entry.
+        x_hat: The state estimates the controllers used, shape (N, B_o, n).
+        w_hat: The disturbance estimates, shape (N, B_o, q).
+        y: The measurements, shape (N, B_o, ny).
+        margin: The row tightenings, shape (N, B_o, nb).
         step_time: Wall time of each batched controller call [s], shape (N,).
         solver: The solver of each member's controller ("" for a plain controller).
         state_names, input_names, disturbance_names: Labels of the columns.
@@ -63,6 +106,11 @@ class BatchTrajectory:
     status: np.ndarray | None
     x_final: np.ndarray
     step_time: np.ndarray
+    observed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+    x_hat: np.ndarray | None = None
+    w_hat: np.ndarray | None = None
+    y: np.ndarray | None = None
+    margin: np.ndarray | None = None
     solver: tuple[str, ...] = ()
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
@@ -81,7 +129,9 @@ class BatchTrajectory:
 
     def member(self, i: int) -> Trajectory:
         """Member ``i`` as a :class:`~cbfkit.Trajectory` (views, no copies; needs every field
-        recorded but ``w``). Its ``solve_time`` is the batched call's time divided by B."""
+        recorded but ``w`` and the observer's). Its ``solve_time`` is the batched call's time
+        divided by B; an observed member has the observer fields that were recorded (the
+        others are (N, 0))."""
         missing = [n for n in ("x", "u", "u_nominal", "status") if getattr(self, n) is None]
         if missing:
             raise ParameterError(
@@ -92,6 +142,12 @@ class BatchTrajectory:
         assert self.status is not None
         n_steps = self.u.shape[0]
         w = self.w[:, i] if self.w is not None else np.zeros((n_steps, 0))
+        observer: dict[str, Any] = {}
+        pos = np.flatnonzero(self.observed == i)
+        if pos.size:
+            for name in _OBSERVED:
+                rec = getattr(self, name)
+                observer[name] = rec[:, pos[0]] if rec is not None else np.zeros((n_steps, 0))
         return Trajectory(
             t=self.t,
             x=self.x[:, i],
@@ -106,6 +162,7 @@ class BatchTrajectory:
             input_names=self.input_names,
             disturbance_names=self.disturbance_names,
             meta={"solver": self.solver[i] if self.solver else "", "batch_size": self.size},
+            **observer,
         )
 
 
@@ -140,11 +197,13 @@ def _plant_rhs(
 
 
 def _disturbance(value: Any, B: int, q: int, n_steps: int):
-    """``(at(t, k) -> (q, B), staged)``: the disturbance at a time and step, and whether it is
-    a callable evaluated at every Runge-Kutta stage time (samples are held over each step)."""
+    """``(at(t, k) -> (q, B), staged, samples)``: the disturbance at a time and step, whether it
+    is a callable evaluated at every Runge-Kutta stage time (samples are held over each step),
+    and the samples as an (N, B, q) view when it is sampled (the record of ``w`` is then that
+    view, not a copy)."""
     if value is None:
         zero = np.zeros((q, B))
-        return (lambda t, k: zero), False
+        return (lambda t, k: zero), False, None
     if callable(value) and not isinstance(value, np.ndarray):
 
         def at(t: float, k: int) -> np.ndarray:
@@ -156,7 +215,7 @@ def _disturbance(value: Any, B: int, q: int, n_steps: int):
             w = w.reshape(B, q) if w.size == B * q and w.ndim else np.broadcast_to(w, (B, q))
             return np.ascontiguousarray(w.T)
 
-        return at, True
+        return at, True, None
     arr = np.asarray(value, dtype=float)
     if arr.ndim == 2 and q == 1:
         arr = arr[:, :, None]
@@ -167,38 +226,75 @@ def _disturbance(value: Any, B: int, q: int, n_steps: int):
         )
     if not np.all(np.isfinite(arr)):
         raise DimensionError("disturbance samples contain NaN or inf.")
-    per_step = np.ascontiguousarray(arr[:n_steps].transpose(0, 2, 1))  # (N, q, B)
-    return (lambda t, k: per_step[k]), False
+    # (N, q, B); a view when q = 1 (a unit dimension does not break contiguity)
+    per_step = np.ascontiguousarray(arr[:n_steps].transpose(0, 2, 1))
+    return (lambda t, k: per_step[k]), False, arr[:n_steps]
 
 
 def _controllers(
     controller: Any, groups: Any, B: int, n: int
-) -> list[tuple[Any, slice | np.ndarray]]:
-    """``[(controller, members)]``: which members each controller drives."""
+) -> list[tuple[int, Any, slice | np.ndarray]]:
+    """``[(index, controller, members)]``: which members each controller drives."""
     ctrls = list(controller) if isinstance(controller, (list, tuple)) else [controller]
     if groups is None:
         if len(ctrls) != 1:
             raise ParameterError(
                 f"{len(ctrls)} controllers need groups= (one controller index per member)."
             )
-        return [(ctrls[0], slice(0, B))]
-    g = np.asarray(groups)
-    if g.shape != (B,) or not np.issubdtype(g.dtype, np.integer):
-        raise DimensionError(f"groups must be integers of shape ({B},); got {g.shape} {g.dtype}.")
-    if g.min() < 0 or g.max() >= len(ctrls):
-        raise ParameterError(f"groups must index the {len(ctrls)} controllers; got {set(g)}.")
-    out: list[tuple[Any, slice | np.ndarray]] = []
-    for j, c in enumerate(ctrls):
-        idx = np.flatnonzero(g == j)
-        if idx.size == 0:
-            continue
-        contiguous = idx[-1] - idx[0] + 1 == idx.size
-        out.append((c, slice(int(idx[0]), int(idx[-1]) + 1) if contiguous else idx))
-    for c, _ in out:
+        out: list[tuple[int, Any, slice | np.ndarray]] = [(0, ctrls[0], slice(0, B))]
+    else:
+        g = np.asarray(groups)
+        if g.shape != (B,) or not np.issubdtype(g.dtype, np.integer):
+            raise DimensionError(
+                f"groups must be integers of shape ({B},); got {g.shape} {g.dtype}."
+            )
+        if g.min() < 0 or g.max() >= len(ctrls):
+            raise ParameterError(f"groups must index the {len(ctrls)} controllers; got {set(g)}.")
+        out = []
+        for j, c in enumerate(ctrls):
+            idx = np.flatnonzero(g == j)
+            if idx.size == 0:
+                continue
+            contiguous = idx[-1] - idx[0] + 1 == idx.size
+            out.append((j, c, slice(int(idx[0]), int(idx[-1]) + 1) if contiguous else idx))
+    for _, c, _ in out:
         if isinstance(c, SafetyFilter) and c.n != n:
             raise DimensionError(f"a filter has {c.n} states but the plant has {n}.")
         if not (isinstance(c, SafetyFilter) or callable(c)):
             raise TypeError(f"a controller must be a SafetyFilter or a callable; got {c!r}.")
+    return out
+
+
+def _observers(
+    observers: Mapping[int, BatchObserver] | None, ctrls: list[Any], n_ctrl: int
+) -> dict[int, BatchObserver]:
+    """The observers by controller index, checked."""
+    out: dict[int, BatchObserver] = {}
+    present = {j: c for j, c, _ in ctrls}
+    for j, obs in (observers or {}).items():
+        if not (isinstance(j, (int, np.integer)) and 0 <= j < n_ctrl):
+            raise ParameterError(
+                f"observers must be keyed by controller index (0 .. {n_ctrl - 1}); got {j!r}."
+            )
+        if not isinstance(obs, BatchObserver):
+            raise TypeError(
+                f"observers[{j}] must be a cbfkit.sim.batch.BatchObserver; got {obs!r}."
+            )
+        missing = [
+            a for a in ("predict", "correct", "x_hat", "w_hat") if not hasattr(obs.estimator, a)
+        ]
+        if missing:
+            raise TypeError(
+                f"observers[{j}].estimator lacks {missing}; a batched estimator has "
+                "correct(Y), predict(U), x_hat and w_hat with one row per member."
+            )
+        if obs.margin is not None and not isinstance(present.get(int(j)), SafetyFilter):
+            raise ParameterError(
+                f"observers[{j}] has a margin, which tightens a SafetyFilter's rows; controller "
+                f"{j} is not a SafetyFilter."
+            )
+        if int(j) in present:
+            out[int(j)] = obs
     return out
 
 
@@ -213,6 +309,7 @@ def simulate_batch(
     params: Mapping[Any, Any] | None = None,
     groups: Any = None,
     size: int | None = None,
+    observers: Mapping[int, BatchObserver] | None = None,
     method: str | Tableau = "rk4",
     substeps: int = 1,
     t0: float = 0.0,
@@ -236,18 +333,21 @@ def simulate_batch(
             (one value per member: e.g. an added-mass error per run). Controllers keep theirs.
         groups: With several controllers, the index of each member's controller, shape (B,).
         size: B, when nothing else gives it.
+        observers: By controller index, a :class:`BatchObserver` for the members that
+            controller drives: it then sees the estimates only (module docstring).
         method: Integrator name (as for :func:`cbfkit.simulate`) or a :class:`Tableau`.
         substeps: Plant integration steps per control period.
         t0: Start time [s].
-        record: The fields to keep per step, from ``("x", "u", "u_nominal", "w", "status")``;
-            leave out what is not needed to bound the memory (8 B per number).
+        record: The fields to keep per step, from :data:`RECORDABLE`; leave out what is not
+            needed to bound the memory (8 B per number). A sampled ``w`` costs nothing: its
+            record is a view of the samples.
 
     Returns:
         A :class:`BatchTrajectory`.
 
     Raises:
-        SimulationError: a non-finite state or a controller error (names the step, the time
-            and the first member concerned).
+        SimulationError: a non-finite state or a controller, sensor or estimator error (names
+            the step, the time and the first member concerned).
         DimensionError, ParameterError: bad arguments.
     """
     if not isinstance(plant, ControlAffineSystem):
@@ -278,16 +378,22 @@ def simulate_batch(
     if not np.all(np.isfinite(X0)):
         raise DimensionError("x0 must be finite.")
     rhs, p = _plant_rhs(plant, params, B)
-    w_at, staged = _disturbance(disturbance, B, q, n_steps)
+    w_at, staged, w_samples = _disturbance(disturbance, B, q, n_steps)
+    n_ctrl = len(controller) if isinstance(controller, (list, tuple)) else 1
     ctrls = _controllers(controller, groups, B, n)
-    fasts = [_interval_rows(c) if isinstance(c, SafetyFilter) else None for c, _ in ctrls]
+    obs = _observers(observers, ctrls, n_ctrl)
+    fasts = [_interval_rows(c) if isinstance(c, SafetyFilter) else None for _, c, _ in ctrls]
 
     keep = set(record)
     xs = np.empty((n_steps + 1, B, n)) if "x" in keep else None
     us = np.empty((n_steps, B, m)) if "u" in keep else None
     ks = np.empty((n_steps, B, m)) if "u_nominal" in keep else None
-    ws = np.empty((n_steps, B, q)) if "w" in keep else None
+    ws = np.empty((n_steps, B, q)) if "w" in keep and w_samples is None else None
     sts = np.zeros((n_steps, B), dtype=np.int8) if "status" in keep else None
+    loops = [
+        _ObservedLoop(obs[j], c, np.arange(B)[members], m, n_steps, keep) if j in obs else None
+        for j, c, members in ctrls
+    ]
     step_time = np.empty(n_steps)
     if xs is not None:
         xs[0] = X0
@@ -309,8 +415,12 @@ def simulate_batch(
                 t = t0 + k * dt
                 Wt = w_at(t, k)
                 c0 = clock()
-                for (ctrl, members), fast in zip(ctrls, fasts, strict=True):
-                    _control(ctrl, fast, t, Xt, Wt, members, U, K, S)
+                for (_, ctrl, members), fast, loop in zip(ctrls, fasts, loops, strict=True):
+                    if loop is None:
+                        _control(ctrl, fast, t, Xt[:, members], Wt[:, members], None, None,
+                                 members, U, K, S)  # fmt: skip
+                    else:
+                        loop.step(k, t, Xt[:, members], Wt[:, members], fast, members, U, K, S)
                 step_time[k] = clock() - c0
                 if us is not None:
                     us[k] = U
@@ -342,29 +452,133 @@ def simulate_batch(
         except SimulationError:
             raise
         except Exception as exc:
+            where = next((lp.phase for lp in loops if lp is not None and lp.phase), "controller")
             raise SimulationError(
-                f"the controller failed at step {k} (t = {t0 + k * dt:.6g} s): {exc}",
+                f"the {where} failed at step {k} (t = {t0 + k * dt:.6g} s): {exc}",
                 step=k,
                 t=t0 + k * dt,
             ) from exc
     solver = ["" for _ in range(B)]
-    for ctrl, members in ctrls:
+    for _, ctrl, members in ctrls:
         for i in np.arange(B)[members]:
             solver[i] = ctrl.solver if isinstance(ctrl, SafetyFilter) else ""
+    done = [lp for lp in loops if lp is not None]
+    observed = np.concatenate([lp.members for lp in done]) if done else np.zeros(0, np.intp)
+    order = np.argsort(observed, kind="stable")
+    fields: dict[str, Any] = {}
+    for name in _OBSERVED:  # one column per observed member, in the members' order
+        parts = [lp.records[name] for lp in done if name in lp.records]
+        recorded = bool(parts) and len(parts) == len(done)
+        if not recorded:
+            fields[name] = None
+        else:  # one observer (the common case): its records as they are, no copy
+            fields[name] = parts[0] if len(parts) == 1 else np.concatenate(parts, 1)[:, order]
     return BatchTrajectory(
         t=t0 + dt * np.arange(n_steps + 1),
         x=xs,
         u=us,
         u_nominal=ks,
-        w=ws,
+        w=w_samples if "w" in keep and w_samples is not None else ws,
         status=sts,
         x_final=np.ascontiguousarray(Xt.T),
         step_time=step_time,
+        observed=observed[order],
+        **fields,
         solver=tuple(solver),
         state_names=tuple(map(str, plant.states)),
         input_names=tuple(map(str, plant.inputs)),
         disturbance_names=tuple(map(str, plant.disturbances)),
     )
+
+
+class _ObservedLoop:
+    """Sensors -> estimator -> controller -> estimator for the members of one controller."""
+
+    def __init__(
+        self,
+        obs: BatchObserver,
+        ctrl: Any,
+        members: np.ndarray,
+        m: int,
+        n_steps: int,
+        keep: set[str],
+    ) -> None:
+        self.obs, self.ctrl, self.members = obs, ctrl, members
+        self.b = members.size
+        self.is_filter = isinstance(ctrl, SafetyFilter)
+        self.known = self.is_filter and ctrl.disturbance_known
+        self.u_prev = np.zeros((self.b, m))
+        self.phase = ""
+        self.keep = keep
+        self.n_steps = n_steps
+        self.records: dict[str, np.ndarray] = {}
+        self.param_index = (
+            {str(s): i for i, s in enumerate(ctrl._rows.param_syms)} if self.is_filter else {}
+        )
+
+    def _record(self, name: str, k: int, value: np.ndarray) -> None:
+        if name not in self.keep:
+            return
+        rec = self.records.get(name)
+        if rec is None:
+            rec = self.records[name] = np.empty((self.n_steps, *value.shape))
+        rec[k] = value
+
+    def _params(self) -> list[Any] | None:
+        """The filter's parameter values with the estimator's per-member ones, or None."""
+        given = getattr(self.obs.estimator, "filter_params", None)
+        if not given or not self.is_filter:
+            return None
+        p = list(self.ctrl._rows.p)
+        for key, value in given.items():
+            name = str(key)
+            if name not in self.param_index:
+                raise ParameterError(
+                    f"the estimator's filter_params name {name!r}, which is not a parameter of "
+                    f"the filter; its parameters are {sorted(self.param_index)}."
+                )
+            p[self.param_index[name]] = np.asarray(value, dtype=float)
+        return p
+
+    def step(self, k, t, Xm, Wm, fast, members, U, K, S) -> None:
+        obs, est = self.obs, self.obs.estimator
+        self.phase = "sensors"
+        Y = np.asarray(obs.measurement(t, Xm.T, Wm.T), dtype=float)
+        if Y.ndim != 2 or Y.shape[0] != self.b or not np.all(np.isfinite(Y)):
+            raise DimensionError(
+                f"the sensors returned shape {Y.shape} (or non-finite values); expected "
+                f"({self.b}, ny) finite numbers, one row per observed member."
+            )
+        self.phase = "estimator"
+        est.correct(Y)
+        Xh = np.asarray(est.x_hat, dtype=float)
+        Wh = np.asarray(est.w_hat, dtype=float)
+        if not (np.all(np.isfinite(Xh)) and np.all(np.isfinite(Wh))):
+            i = (
+                int(np.flatnonzero(~np.all(np.isfinite(Xh), axis=1))[0])
+                if not np.all(np.isfinite(Xh))
+                else 0
+            )
+            raise DimensionError(
+                f"the estimate of observed member {i} is not finite: x_hat = {Xh[i].tolist()}."
+            )
+        MG = None
+        self.phase = "controller"
+        if obs.margin is not None:
+            MG = np.asarray(obs.margin(Xh, self.u_prev, Wh, getattr(est, "covariance", None)))
+        P = self._params()
+        _control(self.ctrl, fast, t, np.ascontiguousarray(Xh.T), Wh.T if self.known else Wm,
+                 MG, P, members, U, K, S)  # fmt: skip
+        Um = U[members]
+        self.u_prev = Um
+        self.phase = "estimator"
+        est.predict(Um)
+        self.phase = ""
+        self._record("x_hat", k, Xh)
+        self._record("w_hat", k, Wh)
+        self._record("y", k, Y)
+        if MG is not None:
+            self._record("margin", k, MG)
 
 
 def _batch_size(X0, disturbance, params, groups, size, n) -> int:
@@ -390,10 +604,12 @@ def _batch_size(X0, disturbance, params, groups, size, n) -> int:
 
 def _interval_rows(flt: SafetyFilter) -> Callable[..., Any] | None:
     """For a one-input filter on the exact ``interval`` solver with a symbolic nominal law, and
-    either no runtime disturbance or one known disturbance: ``rows(Xt (n, b), Wt (q, b)) ->
-    (U, K, feasible)`` from one evaluation of the compiled rows (``solve_batch`` evaluates
-    them again for the status, and loops over the states for a known ``w``); None otherwise.
-    A known ``w`` enters each row's offset as ``c + Le w``, the arithmetic of ``solve``."""
+    either no runtime disturbance or one known disturbance: ``rows(Xt (n, b), Wt (q, b), MG
+    (b, nb) or None, p) -> (U, K, feasible)`` from one evaluation of the compiled rows
+    (``solve_batch`` evaluates them again for the status, and loops over the states for a
+    known ``w``); None otherwise. ``p`` is the parameter list (entries may be (b,) arrays, one
+    value per member), None for the filter's own. A known ``w`` enters each row's offset as
+    ``c + Le w`` and a margin as ``- margin``, the arithmetic of ``solve``."""
     try:
         known = flt._w_runtime and flt.disturbance_known
         applies = (
@@ -401,6 +617,7 @@ def _interval_rows(flt: SafetyFilter) -> Callable[..., Any] | None:
             and flt.m == 1
             and not flt._solver.soft
             and flt._k_symbolic
+            and not flt.clfs
             and (not flt._w_runtime or (known and flt._rows.qe == 1))
         )
         compiled = flt._rows  # the filter's compiled rows (cbfkit.filter.rows.CompiledRows)
@@ -424,10 +641,13 @@ def _interval_rows(flt: SafetyFilter) -> Callable[..., Any] | None:
         else None
     )
 
-    def rows(Xt: np.ndarray, Wt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def rows(Xt: np.ndarray, Wt: np.ndarray, MG: Any, p: Any) -> tuple[np.ndarray, ...]:
+        pv = compiled.p if p is None else p
         with np.errstate(all="ignore"):  # non-finite rows are checked by the caller
-            V = rows_batch(Xt, compiled.p)
-            C = V[sl_c] + le_batch(Xt, compiled.p) * Wt[0] if le_batch is not None else V[sl_c]
+            V = rows_batch(Xt, pv)
+            C = V[sl_c] + le_batch(Xt, pv) * Wt[0] if le_batch is not None else V[sl_c]
+            if MG is not None:
+                C = C - MG.T
         U, feasible = solve(V[0], V[sl_A], C)
         feasible &= np.isfinite(U)
         return U, V[0], feasible
@@ -435,35 +655,54 @@ def _interval_rows(flt: SafetyFilter) -> Callable[..., Any] | None:
     return rows
 
 
-def _control(ctrl, fast, t, Xt, Wt, members, U, K, S) -> None:
-    """Fill ``U``, ``K`` (nominal) and ``S`` (status codes) for ``members``."""
+def _solve_one(ctrl: SafetyFilter, x, w, t, mg, p, i) -> Any:
+    """``ctrl.solve`` for one member, with that member's parameter values when ``p`` has any."""
+    if p is None:
+        return ctrl.solve(x, w=w, t=t, margin=mg)
+    syms = ctrl._rows.param_syms
+    own = dict(zip(syms, ctrl._rows.p, strict=True))
+    mine = {s: float(v[i]) if np.ndim(v) else float(v) for s, v in zip(syms, p, strict=True)}
+    ctrl.update_params(mine)
+    try:
+        return ctrl.solve(x, w=w, t=t, margin=mg)
+    finally:
+        ctrl.update_params(own)
+
+
+def _control(ctrl, fast, t, Xc, Wc, MG, P, members, U, K, S) -> None:
+    """Fill ``U``, ``K`` (nominal) and ``S`` (status codes) for ``members``, whose controller
+    sees the states ``Xc`` (n, b) and disturbances ``Wc`` (q, b) (true or estimated); ``MG``
+    (b, nb) tightens the rows and ``P`` holds per-member parameter values (both may be None)."""
     if fast is not None:
-        u, k, ok = fast(Xt[:, members], Wt[:, members])
+        u, k, ok = fast(Xc, Wc, MG, P)
         U[members, 0], K[members, 0] = u, k
         S[members] = u != k  # NOMINAL = 0, FILTERED = 1, as the single-run step reports it
         if not ok.all():  # infeasible or non-finite: the filter's own solve says what happened
-            for i in np.arange(U.shape[0])[members][~ok]:
-                w = Wt[:, i] if ctrl.disturbance_known else None
-                res = ctrl.solve(Xt[:, i], w=w, t=t)
+            for j in np.flatnonzero(~ok).tolist():
+                i = int(np.arange(U.shape[0])[members][j])
+                w = Wc[:, j] if ctrl.disturbance_known else None
+                res = _solve_one(ctrl, Xc[:, j], w, t, None if MG is None else MG[j], P, j)
                 U[i], K[i], S[i] = res.u, res.u_nominal, res.status.value
         return
-    Xm = Xt.T[members]
+    Xm = Xc.T
     if not isinstance(ctrl, SafetyFilter):
         Um = np.asarray(ctrl(t, Xm), dtype=float)
         U[members] = Um.reshape(U[members].shape)
         K[members] = U[members]
         S[members] = 0
         return
-    w = Wt.T[members] if ctrl.disturbance_known else None
-    if ctrl._k_symbolic and w is None:
+    w = Wc.T if ctrl.disturbance_known else None
+    if ctrl._k_symbolic and w is None and MG is None and P is None:
         # solve_batch: vectorised for the exact solvers, a loop of solve() otherwise
         Um, st = ctrl.solve_batch(Xm, t=t, return_status=True)
         U[members] = Um
         S[members] = np.fromiter(map(_CODE.__getitem__, st), dtype=np.int8, count=len(st))
         K[members] = ctrl._rows.batch(np.ascontiguousarray(Xm.T), ctrl._rows.p)[: ctrl.m].T
         return
-    for i, x in zip(np.arange(U.shape[0])[members], Xm, strict=True):
-        res = ctrl.solve(x, w=None if w is None else Wt[:, i], t=t)
+    for j, (i, x) in enumerate(zip(np.arange(U.shape[0])[members].tolist(), Xm, strict=True)):
+        res = _solve_one(
+            ctrl, x, None if w is None else w[j], t, None if MG is None else MG[j], P, j
+        )
         U[i], K[i], S[i] = res.u, res.u_nominal, res.status.value
 
 
