@@ -154,6 +154,26 @@ class _Mismatch(Exception):
     """``bolt.run`` asked for a simulation the batch did not make (the replay cannot serve it)."""
 
 
+class _Memo:
+    """Builders memoised by their arguments, for the replays of one group of cells."""
+
+    def __init__(self) -> None:
+        self.built: dict[Any, Any] = {}
+
+    def wrap(self, name: str, fn: Any) -> Any:
+        def memoised(*args: Any, **kwargs: Any) -> Any:
+            try:
+                key = (name, args, tuple(sorted(kwargs.items())))
+                hash(key)
+            except TypeError:  # an unhashable argument: build it
+                return fn(*args, **kwargs)
+            if key not in self.built:
+                self.built[key] = fn(*args, **kwargs)
+            return self.built[key]
+
+        return memoised
+
+
 def _run_group(cells: Sequence[Mapping[str, Any]]) -> list[cbfkit.Report | None]:
     """Cells that share :data:`_GROUP_KEYS`: one closed loop of 2 x len(cells) members
     (nominal and CBF per cell), then ``bolt.run`` of each cell with its two simulations served
@@ -202,6 +222,7 @@ def _run_group(cells: Sequence[Mapping[str, Any]]) -> list[cbfkit.Report | None]
         record=record,
     )
     wall = (time.perf_counter() - t0) / (2 * B)
+    memo = _Memo()
     out: list[cbfkit.Report | None] = []
     for j, c in enumerate(cells):
         served = {"nominal": batch.member(j), "cbf": batch.member(B + j)}
@@ -217,6 +238,7 @@ def _run_group(cells: Sequence[Mapping[str, Any]]) -> list[cbfkit.Report | None]
                 wall,
                 options,
                 checks,
+                memo,
             )
         except _Mismatch:
             report = None
@@ -234,6 +256,7 @@ def _replay(
     wall: float,
     options: Mapping[str, Any],
     observed: _CellChecks | None = None,
+    memo: _Memo | None = None,
 ) -> cbfkit.Report:
     """``bolt.run(**options)`` (plant ``plant_params``) with its simulations served from the
     batch: the run's own code computes every metric, so they are its metrics by construction.
@@ -243,15 +266,19 @@ def _replay(
     and ``cbfkit.simulate`` the member that the batch simulated for the same plant,
     controller, start, duration and disturbance record (and, for the Kalman loop, sensors,
     estimator and margin as the batch had them: ``observed``); any other call raises
-    :class:`_Mismatch` (the cell then runs for real). A worker runs one task at a time in one
+    :class:`_Mismatch` (the cell then runs for real). With ``memo``, the builders of the
+    plant, the Kalman filter, the linearisation and the robust margin return the object they
+    built for the same arguments in an earlier cell of the group (the objects are only built
+    here, never stepped: the simulations are served). A worker runs one task at a time in one
     thread, so the names are swapped for that call only.
     """
     from dataclasses import replace
 
+    from cbfkit.estimation import RobustMargin
+
     from . import bolt
 
     pc, solver0, kwargs = built
-    real_filter, real_simulate, real_sea = bolt.safety_filter, cbfkit.simulate, waves.irregular_sea
 
     def irregular_sea(state: Any, duration: float, dt: float, **kw: Any) -> Any:
         if (state, duration, dt, kw) != (
@@ -290,13 +317,26 @@ def _replay(
             raise _Mismatch(f"simulate(..., {controller!r}, ...) is not a member of the batch")
         return tr
 
-    bolt.safety_filter, cbfkit.simulate = safety_filter, simulate  # type: ignore[assignment]
-    waves.irregular_sea = irregular_sea  # type: ignore[assignment]
+    swaps = [
+        (bolt, "safety_filter", safety_filter),
+        (cbfkit, "simulate", simulate),
+        (waves, "irregular_sea", irregular_sea),
+    ]
+    if memo is not None:  # the builders of the loop's parts, each built once per group
+        swaps += [
+            (bolt, name, memo.wrap(name, getattr(bolt, name)))
+            for name in ("plant", "kalman_estimator", "linearisation")
+        ]
+        real = RobustMargin.for_filter
+        swaps.append((RobustMargin, "for_filter", staticmethod(memo.wrap("for_filter", real))))
+    saved = [(obj, name, obj.__dict__[name]) for obj, name, _ in swaps]
+    for obj, name, value in swaps:
+        setattr(obj, name, value)
     try:
         report = bolt.run(**options, params=plant_params)
     finally:
-        bolt.safety_filter, cbfkit.simulate = real_filter, real_simulate  # type: ignore[assignment]
-        waves.irregular_sea = real_sea  # type: ignore[assignment]
+        for obj, name, value in saved:
+            setattr(obj, name, value)
     if "wall_time_s" in report.metrics.get("cbf", {}):  # the batch's time per member
         report.metrics["cbf"]["wall_time_s"] = wall
     return report
@@ -684,7 +724,7 @@ def _added_mass_scenario() -> cbfkit.Scenario:
         options=tuple(options),
         min_duration=bolt.scenario.min_duration,
         min_duration_reason=bolt.scenario.min_duration_reason,
-        run_batch=BoltBatch(extra=("m1_error",)),
+        run_batch=BoltBatch(extra=("m1_error",), estimators=_ESTIMATORS),
     )
 
 

@@ -146,11 +146,28 @@ def test_cell_equals_cbfkit_run_metrics_json(reference, tmp_path, capsys):
     )
 
 
-def test_cells_the_batch_cannot_do_run_singly(tmp_path, cluster):
-    """The Kalman loop is not batched: its cell runs by bolt.run, beside a batched one."""
+def _assert_cell_equals_run(cell, report, rel=1e-6) -> int:
+    """Every stored metric of ``cell`` (timings aside) equals ``report``'s; how many."""
+    per_ctrl, per_cell = flatten(CellMetrics(report.metrics, tuple(report.trajectories)))
+    checked = 0
+    for ctrl, leaves in per_ctrl.items():
+        for name, value in leaves.items():
+            if not any(t in name for t in TIMING):
+                got = float(cell[name].sel(controller=ctrl))
+                assert got == pytest.approx(value, rel=rel, nan_ok=True), (ctrl, name)
+                checked += 1
+    for name, value in per_cell.items():
+        assert float(cell[name]) == pytest.approx(value, rel=rel, nan_ok=True), name
+        checked += 1
+    return checked
+
+
+def test_kalman_cells_batch_and_qp_backend_cells_run_singly(tmp_path, cluster):
+    """The Kalman loop (the default estimator) batches; a QP backend does not: its cell runs by
+    bolt.run beside the batched one. Both equal bolt.run in every metric."""
     ds = sweep(
         "bolt",
-        {"estimator": ["quasi-static", "kalman"]},
+        {"solver": ["auto", "daqp"]},
         [1],
         out=tmp_path,
         fixed=FIXED,
@@ -159,15 +176,52 @@ def test_cells_the_batch_cannot_do_run_singly(tmp_path, cluster):
         figures=False,
     )
     assert ds["batched"].values.tolist() == [[True], [False]]
-    for estimator in ("quasi-static", "kalman"):
-        report = bolt.scenario(estimator=estimator, seed=1, **FIXED)
-        cell = ds.sel(estimator=estimator, seed=1)
-        for ctrl in ("nominal", "cbf"):
-            for key in ("mean_power", "F_m_pto_band_rms", "F_m_violation_time_fraction"):
-                assert float(cell[key].sel(controller=ctrl)) == pytest.approx(
-                    report.metrics[ctrl][key], rel=1e-6
-                )
-    assert float(ds["w_hat_rms_error"].sel(estimator="kalman", seed=1, controller="cbf")) > 0
+    for solver in ("auto", "daqp"):
+        report = bolt.scenario(solver=solver, seed=1, **FIXED)
+        assert report.metrics["cbf"]["estimator"] == "kalman"
+        assert _assert_cell_equals_run(ds.sel(solver=solver, seed=1), report) > 40
+    assert float(ds["w_hat_rms_error"].sel(solver="auto", seed=1, controller="cbf")) > 0
+
+
+def test_adaptive_kalman_sweep_equals_cbfkit_run(tmp_path, cluster):
+    """adapt_k2 cells (each adapting its own stiffness, from a 20 % wrong k2) batched on the
+    cluster: every metric equals bolt.run, and one cell what `cbfkit run bolt` writes."""
+    fixed = {"duration": 34.0, "dt": 2e-3, "adapt_k2": True, "k2_error": 0.2}
+    ds = sweep(
+        "bolt",
+        {"hs": [1.0, 2.0]},
+        [1, 2],
+        out=tmp_path / "sweep",
+        fixed=fixed,
+        scheduler=cluster,
+        progress=False,
+        figures=False,
+    )
+    assert ds["batched"].all()
+    k2 = ds["k2_estimate"].sel(controller="cbf").values
+    assert np.all(k2 != bolt.Params().k2 * 1.2) and len(np.unique(k2)) == 4  # each adapted
+    for hs, seed in itertools.product([1.0, 2.0], [1, 2]):
+        report = bolt.scenario(hs=hs, seed=seed, **fixed)
+        assert _assert_cell_equals_run(ds.sel(hs=hs, seed=seed), report) > 40
+    args = ["run", "bolt", "--duration", "34", "--dt", "0.002", "--adapt-k2", "true"]
+    args += [
+        "--k2-error",
+        "0.2",
+        "--hs",
+        "2",
+        "--seed",
+        "2",
+        "--out",
+        str(tmp_path / "run"),
+        "--no-figures",
+    ]
+    assert cli_main(args) == 0
+    written = json.loads((tmp_path / "run" / "metrics.json").read_text())["metrics"]
+    cell = ds.sel(hs=2.0, seed=2)
+    for key in ("mean_power", "F_m_pto_band_rms", "k2_estimate", "w_hat_rms_error"):
+        assert float(cell[key].sel(controller="cbf")) == pytest.approx(
+            written["cbf"][key], rel=1e-6
+        )
 
 
 def test_single_run_path_equals_batched(reference, tmp_path, cluster):

@@ -438,7 +438,7 @@ def simulate_batch(
                     else:
                         Ws = [Wt] * len(tab.b)
                     Xt = _rk_step(rhs, Xt, Ut, Ws, p, ha, hb, tab.b)
-                if not np.all(np.isfinite(Xt)):
+                if not math.isfinite(Xt.sum()) and not np.all(np.isfinite(Xt)):
                     i = int(np.flatnonzero(~np.all(np.isfinite(Xt), axis=0))[0])
                     raise SimulationError(
                         f"the state of member {i} became non-finite at step {k} (t = {t + dt:.6g} "
@@ -544,7 +544,8 @@ class _ObservedLoop:
         obs, est = self.obs, self.obs.estimator
         self.phase = "sensors"
         Y = np.asarray(obs.measurement(t, Xm.T, Wm.T), dtype=float)
-        if Y.ndim != 2 or Y.shape[0] != self.b or not np.all(np.isfinite(Y)):
+        # a sum is finite only if every entry is (the single loop's check, without a mask)
+        if Y.ndim != 2 or Y.shape[0] != self.b or not math.isfinite(Y.sum()):
             raise DimensionError(
                 f"the sensors returned shape {Y.shape} (or non-finite values); expected "
                 f"({self.b}, ny) finite numbers, one row per observed member."
@@ -553,14 +554,12 @@ class _ObservedLoop:
         est.correct(Y)
         Xh = np.asarray(est.x_hat, dtype=float)
         Wh = np.asarray(est.w_hat, dtype=float)
-        if not (np.all(np.isfinite(Xh)) and np.all(np.isfinite(Wh))):
-            i = (
-                int(np.flatnonzero(~np.all(np.isfinite(Xh), axis=1))[0])
-                if not np.all(np.isfinite(Xh))
-                else 0
-            )
+        if not math.isfinite(Xh.sum() + Wh.sum()):
+            bad = ~(np.all(np.isfinite(Xh), axis=1) & np.all(np.isfinite(Wh), axis=1))
+            i = int(np.flatnonzero(bad)[0]) if bad.any() else 0
             raise DimensionError(
-                f"the estimate of observed member {i} is not finite: x_hat = {Xh[i].tolist()}."
+                f"the estimate of observed member {i} is not finite: x_hat = {Xh[i].tolist()}, "
+                f"w_hat = {Wh[i].tolist()}."
             )
         MG = None
         self.phase = "controller"
