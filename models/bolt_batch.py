@@ -29,10 +29,14 @@ member), exactly when :class:`~cbfkit.models.bolt.AdaptiveStiffness` does it.
 Which cells batch: those whose options this runner knows (the Bolt scenario's, and
 ``m1_error`` for :data:`added_mass`), with an exact solver (``auto`` picks ``interval``).
 QP backends and any option the scenario gains later run by ``bolt.run`` one at a time, as does
-a cell whose run asks for a simulation the batch did not make. Memory: a member keeps its
-states, inputs, statuses (and an observed member its estimates), a cell its sea record, so a
-task takes at most :data:`TASK_MEMORY` bytes' worth of cells; each cell's records go once its
-metrics are out.
+a cell whose run asks for a simulation the batch did not make.
+
+Memory: a member keeps its states, inputs, statuses (and an observed member its estimates),
+a cell its sea's force record (shared by its two members); the sea itself is made again by
+``bolt.run`` in the replay. When a task's records would exceed :data:`TASK_MEMORY`, they go
+to files in a temporary folder (``simulate_batch``'s ``spill``) and each cell's are read back
+for its replay only, so a task holds its cells' force records, a few MB of buffers and one
+cell's trajectories at a time, whatever the duration.
 
 :data:`added_mass` is the Bolt with an added-mass error, for the paper's robustness claim: the
 plant's m1 is ``(1 + m1_error)`` times Table 1's, the controller's is not (the paper's filter
@@ -41,6 +45,7 @@ rows do not contain m1 at all; the oracle's do).
 
 from __future__ import annotations
 
+import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
@@ -57,7 +62,7 @@ if TYPE_CHECKING:  # bolt imports this module to register the runner: import it 
 
 __all__ = ["TASK_MEMORY", "BoltBatch", "run_batch"]  # and added_mass (built on first use)
 
-#: Bytes of recorded trajectories (and sea records) one batched task may hold.
+#: Bytes of records one batched task may hold in memory (beyond that they go to files).
 TASK_MEMORY = 512 * 2**20
 
 #: Options the batched loop reproduces; a cell with any other goes to ``bolt.run``.
@@ -83,10 +88,12 @@ _ESTIMATORS = frozenset({"quasi-static", "true"})
 _ALL_ESTIMATORS = _ESTIMATORS | {"kalman"}
 _EXACT_SOLVERS = frozenset({"auto", "interval"})
 #: Bytes per simulated step and cell: two members of x (4 numbers), u, u_nominal (8 B each)
-#: and a status byte, the force record of both members, and the sea record (t, eta, force);
-#: the Kalman loop's CBF member adds x_hat and w_hat (5 numbers).
-_BYTES_PER_STEP = 2 * (6 * 8 + 1) + 2 * 8 + 3 * 8
+#: and a status byte, and the force record both share; the Kalman loop's CBF member adds
+#: x_hat and w_hat (5 numbers).
+_BYTES_PER_STEP = 2 * (6 * 8 + 1) + 8
 _KALMAN_BYTES_PER_STEP = 5 * 8
+#: With the records in files: the force record, and as much again for the replay's arrays.
+_SPILLED_BYTES_PER_STEP = 2 * 8
 
 
 class BoltBatch:
@@ -114,10 +121,9 @@ class BoltBatch:
         )
 
     def max_cells(self, options: Mapping[str, Any]) -> int:
-        """How many cells of these options fit in :data:`TASK_MEMORY`."""
+        """How many cells of these options fit in :data:`TASK_MEMORY` (records in files)."""
         steps = round(float(options["duration"]) / float(options["dt"])) + 1
-        per = _BYTES_PER_STEP + (_KALMAN_BYTES_PER_STEP if options["estimator"] == "kalman" else 0)
-        return max(1, int(TASK_MEMORY // (per * steps)))
+        return max(1, int(TASK_MEMORY // (_SPILLED_BYTES_PER_STEP * steps)))
 
     def __call__(self, cells: Sequence[Mapping[str, Any]]) -> list[CellMetrics | None]:
         """Run ``cells`` (full option sets of the Bolt scenario); None for those not supported."""
@@ -193,63 +199,68 @@ def _run_group(cells: Sequence[Mapping[str, Any]]) -> list[cbfkit.Report | None]
     pc = replace(params, k2=params.k2 * (1.0 + first["k2_error"]))  # the controller's
     B = len(cells)
     plants = [replace(params, m1=params.m1 * (1.0 + c.get("m1_error", 0.0))) for c in cells]
-    force = np.empty((round(duration / dt) + 1, 2 * B))
-    seas: list[Any] = []
-    for j, c in enumerate(cells):
+    steps = round(duration / dt) + 1
+    force = np.empty((steps, B))
+    for j, c in enumerate(cells):  # the seas: their force records only (bolt.run remakes them)
         sea = waves.irregular_sea(
             waves.SeaState(c["hs"], c["tp"]), duration, dt, seed=c["seed"], k1=params.k1
         )
-        force[:, j] = force[:, B + j] = sea.force
-        seas.append(sea)  # served again to bolt.run (_replay)
+        force[:, j] = sea.force
+        del sea
     kwargs = {"disturbance": "known"} if estimator != "quasi-static" else {}
     flt = bolt.safety_filter(pc, solver=first["solver"], **kwargs)
     observers, record, observer = {}, ["x", "u", "u_nominal", "w", "status"], None
+    per_cell = _BYTES_PER_STEP
     if estimator == "kalman":
         observer = _KalmanObserver(cells, plants, pc, flt, dt)
         observers = {1: observer.batch_observer()}
         record += ["x_hat", "w_hat"]
-    t0 = time.perf_counter()
-    batch = cbfkit.simulate_batch(
-        bolt.plant(params),
-        [_nominal_batch(params), flt],
-        bolt.equilibrium(params),
-        duration,
-        dt,
-        disturbance=force,
-        params={"m1": np.array([p.m1 for p in plants] * 2)},
-        groups=np.repeat([0, 1], B),
-        observers=observers,
-        record=record,
-    )
-    wall = (time.perf_counter() - t0) / (2 * B)
-    memo = _Memo()
-    out: list[cbfkit.Report | None] = []
-    for j, c in enumerate(cells):
-        served = {"nominal": batch.member(j), "cbf": batch.member(B + j)}
-        options = {k: v for k, v in c.items() if k != "m1_error"}
-        checks = observer.checks(j) if observer is not None else None
-        try:
-            report = _replay(
-                served,
-                seas[j],
-                flt,
-                (pc, first["solver"], kwargs),
-                plants[j],
-                wall,
-                options,
-                checks,
-                memo,
-            )
-        except _Mismatch:
-            report = None
-        out.append(report)
-        seas[j] = served = None  # type: ignore[assignment]  # a cell's records go now
+        per_cell += _KALMAN_BYTES_PER_STEP
+    with tempfile.TemporaryDirectory(prefix="cbfkit-batch-") as folder:
+        spill = folder if B * per_cell * steps > TASK_MEMORY else None
+        t0 = time.perf_counter()
+        batch = cbfkit.simulate_batch(
+            bolt.plant(params),
+            [_nominal_batch(params), flt],
+            bolt.equilibrium(params),
+            duration,
+            dt,
+            disturbance=force,
+            disturbance_index=np.tile(np.arange(B), 2),  # a cell's two members: one sea
+            params={"m1": np.array([p.m1 for p in plants] * 2)},
+            groups=np.repeat([0, 1], B),
+            observers=observers,
+            record=record,
+            spill=spill,
+        )
+        wall = (time.perf_counter() - t0) / (2 * B)
+        memo = _Memo()
+        out: list[cbfkit.Report | None] = []
+        for j, c in enumerate(cells):
+            served = {"nominal": batch.member(j), "cbf": batch.member(B + j)}
+            options = {k: v for k, v in c.items() if k != "m1_error"}
+            checks = observer.checks(j) if observer is not None else None
+            try:
+                report = _replay(
+                    served,
+                    flt,
+                    (pc, first["solver"], kwargs),
+                    plants[j],
+                    wall,
+                    options,
+                    checks,
+                    memo,
+                )
+            except _Mismatch:
+                report = None
+            out.append(report)
+            del served  # a cell's trajectories go once its metrics are out
+        batch.close()
     return out
 
 
 def _replay(
     served: dict[str, cbfkit.Trajectory],
-    sea: Any,
     flt: cbfkit.SafetyFilter,
     built: tuple[Any, str, dict[str, Any]],
     plant_params: Any,
@@ -261,9 +272,8 @@ def _replay(
     """``bolt.run(**options)`` (plant ``plant_params``) with its simulations served from the
     batch: the run's own code computes every metric, so they are its metrics by construction.
 
-    While it runs, ``waves.irregular_sea`` returns the cell's sea for the arguments it was
-    made with, ``bolt.safety_filter`` the batch's filter for the arguments it was built with,
-    and ``cbfkit.simulate`` the member that the batch simulated for the same plant,
+    While it runs, ``bolt.safety_filter`` returns the batch's filter for the arguments it was
+    built with, and ``cbfkit.simulate`` the member that the batch simulated for the same plant,
     controller, start, duration and disturbance record (and, for the Kalman loop, sensors,
     estimator and margin as the batch had them: ``observed``); any other call raises
     :class:`_Mismatch` (the cell then runs for real). With ``memo``, the builders of the
@@ -279,16 +289,6 @@ def _replay(
     from . import bolt
 
     pc, solver0, kwargs = built
-
-    def irregular_sea(state: Any, duration: float, dt: float, **kw: Any) -> Any:
-        if (state, duration, dt, kw) != (
-            sea.sea,
-            sea.duration,
-            sea.dt,
-            {"seed": sea.seed, "k1": plant_params.k1},
-        ):
-            raise _Mismatch(f"irregular_sea({state}, {duration}, {dt}, {kw})")
-        return sea
 
     def safety_filter(params: Any, solver: str = "auto", **kw: Any) -> Any:
         # the controller's parameters: the batch's, with the plant's m1 (added-mass cells)
@@ -317,10 +317,9 @@ def _replay(
             raise _Mismatch(f"simulate(..., {controller!r}, ...) is not a member of the batch")
         return tr
 
-    swaps = [
+    swaps: list[tuple[Any, str, Any]] = [
         (bolt, "safety_filter", safety_filter),
         (cbfkit, "simulate", simulate),
-        (waves, "irregular_sea", irregular_sea),
     ]
     if memo is not None:  # the builders of the loop's parts, each built once per group
         swaps += [

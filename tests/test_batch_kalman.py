@@ -153,9 +153,12 @@ def test_support_of_the_batched_runner():
     added = bolt_batch.added_mass.run_batch
     assert not added.supports({**base, "m1_error": 0.1})
     assert added.supports({**base, "m1_error": 0.1, "estimator": "quasi-static"})
-    kalman = bolt_batch.run_batch.max_cells({**base, "duration": 600.0})
-    paper = bolt_batch.run_batch.max_cells({**base, "duration": 600.0, "estimator": "true"})
-    assert 1 <= kalman < paper  # the estimates take room
+    # the records go to files when they do not fit: a task is bounded by its force records
+    # (8 B a step and cell, with as much again for the replay), 600 s cells: 55 a task
+    steps = 600_001
+    assert bolt_batch.run_batch.max_cells({**base, "duration": 600.0}) == (
+        bolt_batch.TASK_MEMORY // (16 * steps)
+    )
 
 
 def test_observer_errors(seas):

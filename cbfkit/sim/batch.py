@@ -38,7 +38,7 @@ from ..filter.safety_filter import SafetyFilter, Status
 from ..symbolic.systems import ControlAffineSystem
 from .simulate import Tableau, Trajectory, _method
 
-__all__ = ["BatchObserver", "BatchTrajectory", "simulate_batch"]
+__all__ = ["BatchObserver", "BatchTrajectory", "SpilledRecord", "simulate_batch"]
 
 #: What :func:`simulate_batch` can record, one array per name (the last four for the members
 #: that have an observer only).
@@ -75,16 +75,100 @@ _STATUS = np.array(list(Status), dtype=object)
 _CODE = {s: s.value for s in Status}
 
 
+class SpilledRecord:
+    """A per-step record of shape (rows, B, *width) kept in a file instead of memory.
+
+    Rows are buffered in memory ``chunk`` at a time and each full buffer is appended to the
+    file member by member, so that :meth:`column` reads one member's rows with one read per
+    chunk. Memory stays at one buffer, whatever the duration; the file is removed by
+    :meth:`close` (or with the folder it was made in).
+
+    Args:
+        path: The file to write.
+        rows: Number of rows (steps).
+        B: Number of members.
+        width: The shape of one member's entry per row (``()`` for one number).
+        dtype: The numbers' type.
+        chunk: Rows per buffer.
+    """
+
+    def __init__(
+        self,
+        path: Any,
+        rows: int,
+        B: int,
+        width: tuple[int, ...],
+        dtype: Any = float,
+        chunk: int = 4096,
+    ) -> None:
+        self.path, self.shape, self.dtype = path, (rows, B, *width), np.dtype(dtype)
+        self.chunk = max(1, min(int(chunk), rows))
+        self._buf = np.empty((self.chunk, B, *width), dtype=self.dtype)
+        self._file = open(path, "wb")  # closed once the last row is written
+        self._starts: list[tuple[int, int, int]] = []  # (first row, rows, byte offset)
+        self._first = 0
+        self._offset = 0
+
+    def __setitem__(self, k: int, value: Any) -> None:
+        j = k - self._first
+        if j >= self.chunk:
+            self._flush()
+            j = k - self._first
+        self._buf[j] = value
+        if k == self.shape[0] - 1:
+            self._flush(j + 1)
+            self._file.close()
+
+    def _flush(self, used: int | None = None) -> None:
+        used = self.chunk if used is None else used
+        block = np.ascontiguousarray(np.swapaxes(self._buf[:used], 0, 1))  # member-major
+        self._file.write(block.tobytes())
+        self._starts.append((self._first, used, self._offset))
+        self._offset += block.nbytes
+        self._first += used
+
+    def column(self, i: int) -> np.ndarray:
+        """Member ``i``'s rows, shape (rows, *width) (read from the file)."""
+        rows, _, *width = self.shape
+        per_row = int(np.prod(width, dtype=int)) * self.dtype.itemsize
+        out = np.empty((rows, *width), dtype=self.dtype)
+        with open(self.path, "rb") as f:
+            for first, used, offset in self._starts:
+                f.seek(offset + i * used * per_row)
+                out[first : first + used] = np.frombuffer(
+                    f.read(used * per_row), dtype=self.dtype
+                ).reshape(used, *width)
+        return out
+
+    def close(self) -> None:
+        """Remove the file."""
+        import os
+
+        self._file.close()
+        if os.path.exists(self.path):
+            os.remove(self.path)
+
+
+def _column(rec: Any, i: int) -> np.ndarray:
+    """Member ``i`` of a record in memory ((rows, B, ...) array) or in a file."""
+    return rec.column(i) if isinstance(rec, SpilledRecord) else rec[:, i]
+
+
 @dataclass(frozen=True)
 class BatchTrajectory:
     """B closed-loop runs in lockstep; fields not recorded are None.
+
+    With ``simulate_batch(..., spill=folder)`` the per-step records ``x``, ``u``,
+    ``u_nominal``, ``status`` and the observer fields are :class:`SpilledRecord` files of the
+    same shapes (read one member with :meth:`member` or ``record.column(i)``).
 
     Attributes:
         t: Times [s], shape (N+1,).
         x: States, shape (N+1, B, n).
         u: Applied inputs, shape (N, B, m).
         u_nominal: Nominal inputs, shape (N, B, m).
-        w: True disturbances at ``t_k``, shape (N, B, q).
+        w: True disturbances at ``t_k``, shape (N, B, q), or (N, D, q) with ``w_index``.
+        w_index: The column of ``w`` of each member (members sharing one record), or None.
         status: :class:`~cbfkit.Status` codes (``Status.value``), shape (N, B), int8.
         x_final: The last states, shape (B, n) (always kept).
         observed: The members that have an observer, ascending, shape (B_o,); the observer
@@ -99,18 +183,19 @@ class BatchTrajectory:
     """
 
     t: np.ndarray
-    x: np.ndarray | None
-    u: np.ndarray | None
-    u_nominal: np.ndarray | None
+    x: Any
+    u: Any
+    u_nominal: Any
     w: np.ndarray | None
-    status: np.ndarray | None
+    status: Any
     x_final: np.ndarray
     step_time: np.ndarray
     observed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
-    x_hat: np.ndarray | None = None
-    w_hat: np.ndarray | None = None
-    y: np.ndarray | None = None
-    margin: np.ndarray | None = None
+    x_hat: Any = None
+    w_hat: Any = None
+    y: Any = None
+    margin: Any = None
+    w_index: np.ndarray | None = None
     solver: tuple[str, ...] = ()
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
@@ -127,9 +212,17 @@ class BatchTrajectory:
         """Control period [s]."""
         return float(self.t[1] - self.t[0])
 
+    def close(self) -> None:
+        """Remove the files of spilled records (nothing for records in memory)."""
+        for name in ("x", "u", "u_nominal", "status", *_OBSERVED):
+            rec = getattr(self, name)
+            if isinstance(rec, SpilledRecord):
+                rec.close()
+
     def member(self, i: int) -> Trajectory:
-        """Member ``i`` as a :class:`~cbfkit.Trajectory` (views, no copies; needs every field
-        recorded but ``w`` and the observer's). Its ``solve_time`` is the batched call's time
+        """Member ``i`` as a :class:`~cbfkit.Trajectory` (views, no copies, of records in
+        memory; read from the files of spilled ones; needs every field recorded but ``w`` and
+        the observer's). Its ``solve_time`` is the batched call's time
         divided by B; an observed member has the observer fields that were recorded (the
         others are (N, 0))."""
         missing = [n for n in ("x", "u", "u_nominal", "status") if getattr(self, n) is None]
@@ -138,24 +231,25 @@ class BatchTrajectory:
                 f"member() needs the fields {missing}, which this batch did not record; pass "
                 f"record={RECORDABLE} to simulate_batch."
             )
-        assert self.x is not None and self.u is not None and self.u_nominal is not None
-        assert self.status is not None
-        n_steps = self.u.shape[0]
-        w = self.w[:, i] if self.w is not None else np.zeros((n_steps, 0))
+        n_steps = self.t.shape[0] - 1
+        if self.w is None:
+            w = np.zeros((n_steps, 0))
+        else:  # members may share a disturbance record (w_index)
+            w = self.w[:, i if self.w_index is None else self.w_index[i]]
         observer: dict[str, Any] = {}
         pos = np.flatnonzero(self.observed == i)
         if pos.size:
             for name in _OBSERVED:
                 rec = getattr(self, name)
-                observer[name] = rec[:, pos[0]] if rec is not None else np.zeros((n_steps, 0))
+                observer[name] = _column(rec, pos[0]) if rec is not None else np.zeros((n_steps, 0))
         return Trajectory(
             t=self.t,
-            x=self.x[:, i],
-            u=self.u[:, i],
-            u_nominal=self.u_nominal[:, i],
+            x=_column(self.x, i),
+            u=_column(self.u, i),
+            u_nominal=_column(self.u_nominal, i),
             w=w,
             psi=np.zeros((n_steps, 0)),
-            status=_STATUS[self.status[:, i]],
+            status=_STATUS[_column(self.status, i)],
             solve_time=self.step_time / self.size,
             slack=np.zeros((n_steps, 0)),
             state_names=self.state_names,
@@ -196,11 +290,12 @@ def _plant_rhs(
     return fn, [values[s] for s in symbols]
 
 
-def _disturbance(value: Any, B: int, q: int, n_steps: int):
+def _disturbance(value: Any, B: int, q: int, n_steps: int, index: np.ndarray | None = None):
     """``(at(t, k) -> (q, B), staged, samples)``: the disturbance at a time and step, whether it
     is a callable evaluated at every Runge-Kutta stage time (samples are held over each step),
     and the samples as an (N, B, q) view when it is sampled (the record of ``w`` is then that
-    view, not a copy)."""
+    view, not a copy). With ``index`` the samples are (N, D, q) and member i takes column
+    ``index[i]``."""
     if value is None:
         zero = np.zeros((q, B))
         return (lambda t, k: zero), False, None
@@ -219,16 +314,26 @@ def _disturbance(value: Any, B: int, q: int, n_steps: int):
     arr = np.asarray(value, dtype=float)
     if arr.ndim == 2 and q == 1:
         arr = arr[:, :, None]
-    if arr.ndim != 3 or arr.shape[0] not in (n_steps, n_steps + 1) or arr.shape[1:] != (B, q):
+    D = B if index is None else int(arr.shape[1]) if arr.ndim == 3 else -1
+    if arr.ndim != 3 or arr.shape[0] not in (n_steps, n_steps + 1) or arr.shape[1:] != (D, q):
+        what = "B" if index is None else "D (the columns disturbance_index refers to)"
         raise DimensionError(
-            f"batched disturbance samples must have shape (N, B, q) or (N+1, B, q) (or (N, B) "
-            f"for one disturbance) with N = {n_steps}, B = {B}, q = {q}; got {np.shape(value)}."
+            f"batched disturbance samples must have shape (N, {what}, q) or (N+1, {what}, q) "
+            f"(or (N, {what}) for one disturbance) with N = {n_steps}, B = {B}, q = {q}; got "
+            f"{np.shape(value)}."
+        )
+    if index is not None and (index.min() < 0 or index.max() >= D):
+        raise DimensionError(
+            f"disturbance_index must index the {D} columns of the samples; got values from "
+            f"{index.min()} to {index.max()}."
         )
     if not np.all(np.isfinite(arr)):
         raise DimensionError("disturbance samples contain NaN or inf.")
-    # (N, q, B); a view when q = 1 (a unit dimension does not break contiguity)
+    # (N, q, D); a view when q = 1 (a unit dimension does not break contiguity)
     per_step = np.ascontiguousarray(arr[:n_steps].transpose(0, 2, 1))
-    return (lambda t, k: per_step[k]), False, arr[:n_steps]
+    if index is None:
+        return (lambda t, k: per_step[k]), False, arr[:n_steps]
+    return (lambda t, k: per_step[k][:, index]), False, arr[:n_steps]
 
 
 def _controllers(
@@ -310,6 +415,8 @@ def simulate_batch(
     groups: Any = None,
     size: int | None = None,
     observers: Mapping[int, BatchObserver] | None = None,
+    disturbance_index: Any = None,
+    spill: Any = None,
     method: str | Tableau = "rk4",
     substeps: int = 1,
     t0: float = 0.0,
@@ -335,6 +442,11 @@ def simulate_batch(
         size: B, when nothing else gives it.
         observers: By controller index, a :class:`BatchObserver` for the members that
             controller drives: it then sees the estimates only (module docstring).
+        disturbance_index: With samples of shape (N, D, q) or (N+1, D, q), the column each
+            member takes, shape (B,) (members sharing one record, e.g. a nominal and a
+            filtered run on the same sea, without a copy).
+        spill: A folder: keep the per-step records in files there (:class:`SpilledRecord`),
+            so that the memory no longer grows with the duration; None keeps them in memory.
         method: Integrator name (as for :func:`cbfkit.simulate`) or a :class:`Tableau`.
         substeps: Plant integration steps per control period.
         t0: Start time [s].
@@ -371,27 +483,42 @@ def simulate_batch(
         )
     n, m, q = plant.n, plant.m, plant.q
     X0 = np.asarray(x0, dtype=float)
-    B = _batch_size(X0, disturbance, params, groups, size, n)
+    B = (
+        int(np.shape(disturbance_index)[0])
+        if disturbance_index is not None and X0.ndim == 1
+        else _batch_size(X0, disturbance, params, groups, size, n)
+    )
     X0 = np.broadcast_to(X0, (B, n)) if X0.ndim == 1 else X0
     if X0.shape != (B, n):
         raise DimensionError(f"x0 must have shape ({B}, {n}) or ({n},); got {X0.shape}.")
     if not np.all(np.isfinite(X0)):
         raise DimensionError("x0 must be finite.")
     rhs, p = _plant_rhs(plant, params, B)
-    w_at, staged, w_samples = _disturbance(disturbance, B, q, n_steps)
+    w_index = None if disturbance_index is None else np.asarray(disturbance_index)
+    if w_index is not None and (
+        w_index.shape != (B,) or not np.issubdtype(w_index.dtype, np.integer)
+    ):
+        raise DimensionError(
+            f"disturbance_index must be integers of shape ({B},); got {w_index.shape} "
+            f"{w_index.dtype}."
+        )
+    w_at, staged, w_samples = _disturbance(disturbance, B, q, n_steps, w_index)
+    new = _recorder(spill, n_steps)
     n_ctrl = len(controller) if isinstance(controller, (list, tuple)) else 1
     ctrls = _controllers(controller, groups, B, n)
     obs = _observers(observers, ctrls, n_ctrl)
     fasts = [_interval_rows(c) if isinstance(c, SafetyFilter) else None for _, c, _ in ctrls]
 
     keep = set(record)
-    xs = np.empty((n_steps + 1, B, n)) if "x" in keep else None
-    us = np.empty((n_steps, B, m)) if "u" in keep else None
-    ks = np.empty((n_steps, B, m)) if "u_nominal" in keep else None
+    xs = new("x", n_steps + 1, (B, n), float) if "x" in keep else None
+    us = new("u", n_steps, (B, m), float) if "u" in keep else None
+    ks = new("u_nominal", n_steps, (B, m), float) if "u_nominal" in keep else None
     ws = np.empty((n_steps, B, q)) if "w" in keep and w_samples is None else None
-    sts = np.zeros((n_steps, B), dtype=np.int8) if "status" in keep else None
+    sts = new("status", n_steps, (B,), np.int8) if "status" in keep else None
     loops = [
-        _ObservedLoop(obs[j], c, np.arange(B)[members], m, n_steps, keep) if j in obs else None
+        _ObservedLoop(obs[j], c, np.arange(B)[members], m, n_steps, keep, new, j)
+        if j in obs
+        else None
         for j, c, members in ctrls
     ]
     step_time = np.empty(n_steps)
@@ -471,8 +598,15 @@ def simulate_batch(
         recorded = bool(parts) and len(parts) == len(done)
         if not recorded:
             fields[name] = None
-        else:  # one observer (the common case): its records as they are, no copy
-            fields[name] = parts[0] if len(parts) == 1 else np.concatenate(parts, 1)[:, order]
+        elif len(parts) == 1:  # one observer (the common case): its records as they are
+            fields[name] = parts[0]
+        elif any(isinstance(r, SpilledRecord) for r in parts):
+            raise ParameterError(
+                "spill= keeps the records of one observer only; give observers to one "
+                "controller, or spill=None."
+            )
+        else:
+            fields[name] = np.concatenate(parts, 1)[:, order]
     return BatchTrajectory(
         t=t0 + dt * np.arange(n_steps + 1),
         x=xs,
@@ -484,11 +618,35 @@ def simulate_batch(
         step_time=step_time,
         observed=observed[order],
         **fields,
+        w_index=w_index if w_samples is not None and "w" in keep else None,
         solver=tuple(solver),
         state_names=tuple(map(str, plant.states)),
         input_names=tuple(map(str, plant.inputs)),
         disturbance_names=tuple(map(str, plant.disturbances)),
     )
+
+
+def _recorder(spill: Any, n_steps: int) -> Callable[..., Any]:
+    """``new(name, rows, shape, dtype)``: an empty record, in memory or spilled to a file."""
+    if spill is None:
+
+        def in_memory(name: str, rows: int, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+            return np.empty((rows, *shape), dtype=dtype)
+
+        return in_memory
+    from pathlib import Path
+
+    folder = Path(spill)
+    if not folder.is_dir():
+        raise ParameterError(f"spill must be an existing folder; got {str(spill)!r}.")
+    budget = 8 * 2**20  # bytes of buffer per record: a few MB, whatever the duration
+
+    def spilled(name: str, rows: int, shape: tuple[int, ...], dtype: Any) -> SpilledRecord:
+        row = int(np.prod(shape, dtype=int)) * np.dtype(dtype).itemsize
+        path = folder / f"{name}-{id(folder)}-{time.perf_counter_ns()}.bin"
+        return SpilledRecord(path, rows, shape[0], shape[1:], dtype, chunk=max(1, budget // row))
+
+    return spilled
 
 
 class _ObservedLoop:
@@ -502,8 +660,11 @@ class _ObservedLoop:
         m: int,
         n_steps: int,
         keep: set[str],
+        new: Callable[..., Any],
+        index: int,
     ) -> None:
         self.obs, self.ctrl, self.members = obs, ctrl, members
+        self.new, self.index = new, index
         self.b = members.size
         self.is_filter = isinstance(ctrl, SafetyFilter)
         self.known = self.is_filter and ctrl.disturbance_known
@@ -521,7 +682,7 @@ class _ObservedLoop:
             return
         rec = self.records.get(name)
         if rec is None:
-            rec = self.records[name] = np.empty((self.n_steps, *value.shape))
+            rec = self.records[name] = self.new(name, self.n_steps, value.shape, float)
         rec[k] = value
 
     def _params(self) -> list[Any] | None:
