@@ -3,20 +3,21 @@
     python -m benchmarks.sweep speed     128 cells (2 Hs x 2 Tp x 32 seeds, 60 s, nominal and
                                          CBF): the sweep's wall time against the one-by-one
                                          time of `cbfkit run`, measured on a subset of cells
-                                         and extrapolated to 128
+                                         and extrapolated to 128; once for each --estimator
+                                         (default: kalman, the default of `cbfkit run bolt`,
+                                         and quasi-static, the paper's controller)
     python -m benchmarks.sweep memory    peak memory (sum of the resident sizes of the sweep's
                                          process tree, sampled every 0.2 s) of a 128-cell
-                                         sweep of 600 s runs
+                                         sweep of 600 s runs (the default estimator)
     python -m benchmarks.sweep scaling   wall time against the number of cells (one worker
                                          count) and against the number of Dask workers (one
                                          cell count); writes sweep_scaling.png
     python -m benchmarks.sweep all       the three
 
 Every sweep runs as its own ``cbfkit sweep`` process into a fresh folder, as a user would run
-it; its time includes starting the local Dask cluster. The cells use the paper's controller
-(``--estimator quasi-static``), which the Bolt's batched runner takes; cells of the Kalman
-loop run one ``bolt.run`` each on the workers (no batching), so for them a sweep is only as
-fast as its workers are many. Results go to ``benchmarks/results/sweep*.{csv,md,png}``.
+it; its time includes starting the local Dask cluster. Every Bolt loop batches (the Kalman
+loop too: sensors, estimator and margins vectorised over the cells), so both estimators are
+timed. Results go to ``benchmarks/results/sweep*.{csv,md,png}``.
 """
 
 from __future__ import annotations
@@ -37,10 +38,13 @@ from typing import Any
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SPEED_GRID = ["--grid", "hs=1.0,2.0", "--grid", "tp=8.0,11.0", "--seeds", "0-31"]
+#: The estimator of the scaling runs (the speed and memory parts take theirs as arguments).
 FIXED = ["--estimator", "quasi-static"]
 
 
-def _sweep_cmd(out: Path, grid: list[str], duration: float, extra: list[str]) -> list[str]:
+def _sweep_cmd(
+    out: Path, grid: list[str], duration: float, extra: list[str], fixed: list[str] = FIXED
+) -> list[str]:
     return [
         sys.executable,
         "-m",
@@ -50,7 +54,7 @@ def _sweep_cmd(out: Path, grid: list[str], duration: float, extra: list[str]) ->
         *grid,
         "--duration",
         str(duration),
-        *FIXED,
+        *fixed,
         "--out",
         str(out),
         "--quiet",
@@ -114,59 +118,80 @@ def _header() -> str:
     )
 
 
-def speed(subset: int, duration: float) -> list[str]:
+def speed(subset: int, duration: float, estimator: str) -> tuple[list[str], list[Any]]:
     """The 128-cell target: batched sweep against `cbfkit run` one by one (extrapolated)."""
     tmp = Path(tempfile.mkdtemp(prefix="cbfkit-bench-sweep-"))
+    fixed = ["--estimator", estimator]
     one: list[float] = []
     hs_tp_seed = [(hs, tp, s) for s in range(32) for hs in (1.0, 2.0) for tp in (8.0, 11.0)]
 
     def one_by_one(cells: list[tuple[float, float, int]]) -> None:
         for hs, tp, seed in cells:
             cmd = [sys.executable, "-m", "cbfkit.cli", "run", "bolt", "--duration",
-                   str(duration), "--hs", str(hs), "--tp", str(tp), "--seed", str(seed), *FIXED,
+                   str(duration), "--hs", str(hs), "--tp", str(tp), "--seed", str(seed), *fixed,
                    "--out", str(tmp / f"run{len(one)}")]  # fmt: skip
             one.append(_timed(cmd)[0])
 
     # half the single runs before the sweep, half after: a load that changes during the
     # benchmark is shared by both sides of the ratio
     one_by_one(hs_tp_seed[: subset // 2])
-    wall, peak = _timed(_sweep_cmd(tmp / "sweep", SPEED_GRID, duration, []), sample_memory=True)
+    sweep_cmd = _sweep_cmd(tmp / "sweep", SPEED_GRID, duration, [], fixed)
+    wall, peak = _timed(sweep_cmd, sample_memory=True)
     one_by_one(hs_tp_seed[subset // 2 : subset])
-    again, _ = _timed(_sweep_cmd(tmp / "sweep", SPEED_GRID, duration, []))
+    again, _ = _timed(sweep_cmd)
     per_cell = statistics.median(one)
     ratio = 128 * per_cell / wall
     rows = [
-        ("cbfkit run, one cell (median of the subset)", f"{per_cell:.2f} s",
+        (estimator, "cbfkit run, one cell (median of the subset)", f"{per_cell:.2f} s",
          f"{subset} cells, half before and half after the sweep: "
          + ", ".join(f"{t:.2f}" for t in one)),
-        ("cbfkit run x 128, extrapolated", f"{128 * per_cell:.0f} s", "128 x the median"),
-        ("cbfkit sweep, 128 cells (batched, 2 local workers)", f"{wall:.1f} s",
+        (estimator, "cbfkit run x 128, extrapolated", f"{128 * per_cell:.0f} s",
+         "128 x the median"),
+        (estimator, "cbfkit sweep, 128 cells (batched, 2 local workers)", f"{wall:.1f} s",
          f"peak RSS of the process tree {peak / 2**20:.0f} MiB"),
-        ("speed-up", f"{ratio:.1f}x", "target >= 20x"),
-        ("the same sweep again (finished store)", f"{again:.1f} s", "computes nothing"),
+        (estimator, "speed-up", f"{ratio:.1f}x", "target >= 20x"),
+        (estimator, "the same sweep again (finished store)", f"{again:.1f} s",
+         "computes nothing"),
     ]  # fmt: skip
-    _write_csv("sweep_speed.csv", ["what", "value", "note"], rows)
-    return [
-        f"### 128 cells of {duration:g} s (2 Hs x 2 Tp x 32 seeds, nominal and CBF)",
+    lines = [
+        f"### 128 cells of {duration:g} s, --estimator {estimator} (2 Hs x 2 Tp x 32 seeds, "
+        "nominal and CBF)",
         "",
         "| what | value | note |",
         "|---|---|---|",
-        *(f"| {a} | {b} | {c} |" for a, b, c in rows),
+        *(f"| {a} | {b} | {c} |" for _, a, b, c in rows),
+        "",
+        f"Commands: `cbfkit run bolt --duration {duration:g} --hs HS --tp TP --seed S "
+        f"--estimator {estimator} --out DIR` per cell; `cbfkit sweep bolt "
+        f"{' '.join(SPEED_GRID)} --duration {duration:g} --estimator {estimator} --out DIR "
+        "--quiet`.",
+        "",
     ]
+    return lines, rows
 
 
-def memory(duration: float) -> list[str]:
+def memory(duration: float, estimator: str) -> list[str]:
     """Peak memory of a 128-cell sweep of ``duration`` s runs."""
     tmp = Path(tempfile.mkdtemp(prefix="cbfkit-bench-sweep-mem-"))
-    wall, peak = _timed(_sweep_cmd(tmp / "sweep", SPEED_GRID, duration, []), sample_memory=True)
-    rows = [(f"{duration:g}", "128", f"{peak / 2**20:.0f}", f"{wall:.0f}")]
-    _write_csv("sweep_memory.csv", ["duration_s", "cells", "peak_rss_MiB", "wall_s"], rows)
+    fixed = ["--estimator", estimator]
+    cmd = _sweep_cmd(tmp / "sweep", SPEED_GRID, duration, ["--no-figures"], fixed)
+    wall, peak = _timed(cmd, sample_memory=True)
+    rows = [(f"{duration:g}", "128", estimator, f"{peak / 2**20:.0f}", f"{wall:.0f}")]
+    _write_csv(
+        "sweep_memory.csv", ["duration_s", "cells", "estimator", "peak_rss_MiB", "wall_s"], rows
+    )
     return [
-        f"### Peak memory, 128 cells of {duration:g} s",
+        f"### Peak memory, 128 cells of {duration:g} s (--estimator {estimator})",
         "",
-        "| cells | duration [s] | peak RSS of the process tree [MiB] | wall [s] |",
-        "|---|---|---|---|",
-        f"| 128 | {duration:g} | {peak / 2**20:.0f} | {wall:.0f} |",
+        "| cells | duration [s] | estimator | peak RSS of the process tree [MiB] | wall [s] |",
+        "|---|---|---|---|---|",
+        f"| 128 | {duration:g} | {estimator} | {peak / 2**20:.0f} | {wall:.0f} |",
+        "",
+        f"Command: `cbfkit sweep bolt {' '.join(SPEED_GRID)} --duration {duration:g} "
+        f"--estimator {estimator} --out DIR --quiet --no-figures`, its process tree (driver, "
+        "nannies and 2 worker processes) sampled every 0.2 s with psutil; target: at most "
+        "2048 MiB. Records beyond a task's memory budget go to temporary files (read back one "
+        "cell at a time for its metrics), so the peak does not grow with the duration.",
     ]
 
 
@@ -240,6 +265,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--subset", type=int, default=4, help="cbfkit run cells timed (speed)")
     p.add_argument("--duration", type=float, default=60.0, help="cell length of speed [s]")
     p.add_argument("--memory-duration", type=float, default=600.0)
+    p.add_argument(
+        "--estimators",
+        default="kalman,quasi-static",
+        help="the --estimator of each speed measurement (the first also for memory)",
+    )
     p.add_argument("--scaling-duration", type=float, default=20.0)
     p.add_argument("--cells", default="8,16,32,64,128")
     p.add_argument("--workers", default="1,2,3")
@@ -247,10 +277,16 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     parts = ["speed", "memory", "scaling"] if args.part == "all" else [args.part]
     for part in parts:
+        estimators = args.estimators.split(",")
         if part == "speed":
-            lines = speed(args.subset, args.duration)
+            lines, rows = [], []
+            for estimator in estimators:
+                more, more_rows = speed(args.subset, args.duration, estimator)
+                lines += more
+                rows += more_rows
+            _write_csv("sweep_speed.csv", ["estimator", "what", "value", "note"], rows)
         elif part == "memory":
-            lines = memory(args.memory_duration)
+            lines = memory(args.memory_duration, estimators[0])
         else:
             lines = scaling(
                 args.scaling_duration,

@@ -134,9 +134,8 @@ class BoltBatch:
                 key = tuple(c[k] for k in _GROUP_KEYS)
                 groups.setdefault(key, []).append(i)
         for members in groups.values():
-            for i, report in zip(members, _run_group([cells[i] for i in members]), strict=True):
-                if report is not None:
-                    out[i] = CellMetrics(report.metrics, tuple(report.trajectories), batched=True)
+            for i, cell in zip(members, _run_group([cells[i] for i in members]), strict=True):
+                out[i] = cell
         return out
 
 
@@ -180,10 +179,16 @@ class _Memo:
         return memoised
 
 
-def _run_group(cells: Sequence[Mapping[str, Any]]) -> list[cbfkit.Report | None]:
+def _metrics_only(report: cbfkit.Report) -> CellMetrics:
+    """What a sweep keeps of a batched cell: its metrics and the controllers' names."""
+    return CellMetrics(report.metrics, tuple(report.trajectories), batched=True)
+
+
+def _run_group(cells: Sequence[Mapping[str, Any]], keep: Any = _metrics_only) -> list[Any]:
     """Cells that share :data:`_GROUP_KEYS`: one closed loop of 2 x len(cells) members
     (nominal and CBF per cell), then ``bolt.run`` of each cell with its two simulations served
-    from the batch (:func:`_replay`); None for a cell whose run asked for a simulation the
+    from the batch (:func:`_replay`); ``keep(report)`` of each cell (by default its metrics:
+    the trajectories go at once), None for a cell whose run asked for a simulation the
     batch did not make (it then runs for real)."""
     from dataclasses import replace
 
@@ -253,8 +258,8 @@ def _run_group(cells: Sequence[Mapping[str, Any]]) -> list[cbfkit.Report | None]
                 )
             except _Mismatch:
                 report = None
-            out.append(report)
-            del served  # a cell's trajectories go once its metrics are out
+            out.append(None if report is None else keep(report))
+            del served, report  # a cell's trajectories go once its metrics are out
         batch.close()
     return out
 
@@ -695,7 +700,7 @@ def _added_mass_run(m1_error: float = 0.0, **options: Any) -> cbfkit.Report:
             f"the added-mass scenario needs solver in {sorted(_EXACT_SOLVERS)} and no adapt_k2; "
             f"got solver={cell['solver']!r}, adapt_k2={cell['adapt_k2']!r}."
         )
-    report = _run_group([cell])[0]
+    report = _run_group([cell], keep=lambda r: r)[0]
     if report is None:  # bolt.run asked for a simulation this loop does not make
         raise cbfkit.ParameterError(
             f"the added-mass loop cannot reproduce bolt.run with options {cell}; run it "
