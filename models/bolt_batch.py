@@ -45,6 +45,7 @@ rows do not contain m1 at all; the oracle's do).
 
 from __future__ import annotations
 
+import functools
 import tempfile
 import time
 from collections.abc import Mapping, Sequence
@@ -60,7 +61,7 @@ from . import waves
 if TYPE_CHECKING:  # bolt imports this module to register the runner: import it late here
     from . import bolt
 
-__all__ = ["TASK_MEMORY", "BoltBatch", "run_batch"]  # and added_mass (built on first use)
+__all__ = ["TASK_MEMORY", "BoltBatch", "adaptation_reproduced", "run_batch"]  # and added_mass (built on first use)
 
 #: Bytes of records one batched task may hold in memory (beyond that they go to files).
 TASK_MEMORY = 512 * 2**20
@@ -96,6 +97,34 @@ _KALMAN_BYTES_PER_STEP = 5 * 8
 _SPILLED_BYTES_PER_STEP = 2 * 8
 
 
+#: The fingerprint of the adaptation code :class:`_Adaptive` reproduces step for step
+#: (``bolt.AdaptiveStiffness`` and ``bolt.StiffnessEstimator``, :func:`_adaptation_source`).
+_ADAPTATION_REPRODUCED = "7eab2ed174bb80c5"
+
+
+def _adaptation_source() -> str:
+    """A fingerprint of the source of ``bolt.AdaptiveStiffness`` and ``StiffnessEstimator``."""
+    import hashlib
+    import inspect
+
+    from . import bolt
+
+    text = "".join(inspect.getsource(c) for c in (bolt.AdaptiveStiffness, bolt.StiffnessEstimator))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@functools.lru_cache(maxsize=1)
+def adaptation_reproduced() -> bool:
+    """True if the batched adaptation (:class:`_Adaptive`) is the algorithm ``bolt.run`` runs
+    with ``adapt_k2``: any change to those two classes sends adapt_k2 cells to ``bolt.run``
+    one at a time (never a batched answer from another algorithm) until :class:`_Adaptive`
+    follows it and :data:`_ADAPTATION_REPRODUCED` is updated."""
+    try:
+        return _adaptation_source() == _ADAPTATION_REPRODUCED
+    except (OSError, TypeError):  # no source to compare: do not batch the adaptation
+        return False
+
+
 class BoltBatch:
     """``run_batch(cells) -> [CellMetrics or None]`` for the Bolt scenario (module docstring).
 
@@ -117,7 +146,10 @@ class BoltBatch:
             set(options) <= self.handled
             and options.get("solver", "auto") in _EXACT_SOLVERS
             and options.get("estimator") in self.estimators
-            and (not options.get("adapt_k2", False) or options.get("estimator") == "kalman")
+            and (
+                not options.get("adapt_k2", False)
+                or (options.get("estimator") == "kalman" and adaptation_reproduced())
+            )
         )
 
     def max_cells(self, options: Mapping[str, Any]) -> int:

@@ -161,6 +161,23 @@ def test_support_of_the_batched_runner():
     )
 
 
+def test_adaptation_batches_only_the_algorithm_it_reproduces(monkeypatch):
+    """adapt_k2 cells batch while bolt's adaptation code is the one the batch reproduces; any
+    change to it sends them to bolt.run one at a time."""
+    cell = {**bolt.scenario.defaults(), "adapt_k2": True}
+    assert bolt_batch.adaptation_reproduced()
+    assert bolt_batch.run_batch.supports(cell)
+    monkeypatch.setattr(bolt_batch, "_ADAPTATION_REPRODUCED", "0" * 16)
+    bolt_batch.adaptation_reproduced.cache_clear()
+    try:
+        assert not bolt_batch.adaptation_reproduced()
+        assert not bolt_batch.run_batch.supports(cell)
+        assert bolt_batch.run_batch.supports({**cell, "adapt_k2": False})
+        assert bolt_batch.run_batch([{**cell, "duration": 2.0}]) == [None]
+    finally:
+        bolt_batch.adaptation_reproduced.cache_clear()
+
+
 def test_observer_errors(seas):
     flt = bolt.safety_filter(P, disturbance="known")
     force = np.stack([s.force for s in seas], axis=1)[:11]
