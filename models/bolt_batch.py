@@ -93,8 +93,9 @@ _EXACT_SOLVERS = frozenset({"auto", "interval"})
 #: x_hat and w_hat (5 numbers).
 _BYTES_PER_STEP = 2 * (6 * 8 + 1) + 8
 _KALMAN_BYTES_PER_STEP = 5 * 8
-#: With the records in files: the force record, and as much again for the replay's arrays.
-_SPILLED_BYTES_PER_STEP = 2 * 8
+#: With the records in files: the force record, and half as much again for the buffers and
+#: the replay's arrays.
+_SPILLED_BYTES_PER_STEP = 12
 
 
 #: The fingerprint of the adaptation code :class:`_Adaptive` reproduces step for step

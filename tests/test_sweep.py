@@ -500,3 +500,24 @@ def test_progress_line():
     assert re.search(r"\| \d+\.\d\d cells/s \| elapsed 00:00 \| ETA \d\d:\d\d", line), line
     bar.update(3)
     assert out.getvalue().strip().splitlines()[-1].endswith("ETA 00:00")
+
+
+def test_plan_gives_every_worker_the_same_number_of_tasks(monkeypatch):
+    """128 cells of 600 s on 2 workers: two tasks of 64 while 64 fit a task's memory; when
+    only 55 fit, four tasks of 32 (two rounds of both workers), never three (one idle)."""
+    from cbfkit.sweep.grid import Grid
+    from cbfkit.sweep.runner import _plan
+
+    g = Grid.build(
+        bolt.scenario, {"hs": [1.0, 2.0], "tp": [8.0, 11.0]}, range(32), {"duration": 600.0}
+    )
+    todo = list(g.index())
+    defaults = bolt.scenario.defaults()
+    sizes = [len(t) for t in _plan(bolt.scenario, g, todo, defaults, True, None, 2)]
+    assert sizes == [64, 64]
+    monkeypatch.setattr(bolt_batch, "TASK_MEMORY", 55 * 12 * 600_001)
+    sizes = [len(t) for t in _plan(bolt.scenario, g, todo, defaults, True, None, 2)]
+    assert sizes == [32, 32, 32, 32]
+    assert [len(t) for t in _plan(bolt.scenario, g, todo, defaults, True, 50, 2)] == [43, 43, 42]
+    single = _plan(bolt.scenario, g, todo[:3], defaults, False, None, 2)
+    assert single == [[i] for i in todo[:3]]

@@ -160,6 +160,10 @@ def _plan(
         size = batch_size
     size = max(1, size)
     n_tasks = math.ceil(len(batched) / size)
+    if batch_size is None and n_tasks > workers:
+        # a whole number of rounds of the workers: no round with workers idle (3 tasks on 2
+        # workers finish after two tasks' time, 4 smaller ones sooner)
+        n_tasks = min(len(batched), math.ceil(n_tasks / workers) * workers)
     size = math.ceil(len(batched) / n_tasks)  # even tasks
     tasks += [batched[k : k + size] for k in range(0, len(batched), size)]
     return tasks
