@@ -76,7 +76,7 @@ _CODE = {s: s.value for s in Status}
 
 
 class SpilledRecord:
-    """A per-step record of shape (rows, B, *width) kept in a file instead of memory.
+    """A per-step record of shape ``(rows, B) + width`` kept in a file instead of memory.
 
     Rows are buffered in memory ``chunk`` at a time and each full buffer is appended to the
     file member by member, so that :meth:`column` reads one member's rows with one read per
@@ -128,7 +128,7 @@ class SpilledRecord:
         self._first += used
 
     def column(self, i: int) -> np.ndarray:
-        """Member ``i``'s rows, shape (rows, *width) (read from the file)."""
+        """Member ``i``'s rows, shape ``(rows,) + width`` (read from the file)."""
         rows, _, *width = self.shape
         per_row = int(np.prod(width, dtype=int)) * self.dtype.itemsize
         out = np.empty((rows, *width), dtype=self.dtype)
