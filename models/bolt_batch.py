@@ -32,11 +32,12 @@ QP backends and any option the scenario gains later run by ``bolt.run`` one at a
 a cell whose run asks for a simulation the batch did not make.
 
 Memory: a member keeps its states, inputs, statuses (and an observed member its estimates),
-a cell its sea's force record (shared by its two members); the sea itself is made again by
-``bolt.run`` in the replay. When a task's records would exceed :data:`TASK_MEMORY`, they go
-to files in a temporary folder (``simulate_batch``'s ``spill``) and each cell's are read back
-for its replay only, so a task holds its cells' force records, a few MB of buffers and one
-cell's trajectories at a time, whatever the duration.
+a cell its sea (its force record shared by its two members). When a task's records would
+exceed :data:`TASK_MEMORY`, they go to files in a temporary folder (``simulate_batch``'s
+``spill``) and each cell's are read back for its replay only, and of the seas only the force
+records stay (``bolt.run`` makes each sea again in the replay), so a task holds its cells'
+force records, a few MB of buffers and one cell's trajectories at a time, whatever the
+duration.
 
 :data:`added_mass` is the Bolt with an added-mass error, for the paper's robustness claim: the
 plant's m1 is ``(1 + m1_error)`` times Table 1's, the controller's is not (the paper's filter
@@ -61,7 +62,12 @@ from . import waves
 if TYPE_CHECKING:  # bolt imports this module to register the runner: import it late here
     from . import bolt
 
-__all__ = ["TASK_MEMORY", "BoltBatch", "adaptation_reproduced", "run_batch"]  # and added_mass (built on first use)
+__all__ = [
+    "TASK_MEMORY",
+    "BoltBatch",
+    "adaptation_reproduced",
+    "run_batch",
+]  # and added_mass (built on first use)
 
 #: Bytes of records one batched task may hold in memory (beyond that they go to files).
 TASK_MEMORY = 512 * 2**20
@@ -93,6 +99,8 @@ _EXACT_SOLVERS = frozenset({"auto", "interval"})
 #: x_hat and w_hat (5 numbers).
 _BYTES_PER_STEP = 2 * (6 * 8 + 1) + 8
 _KALMAN_BYTES_PER_STEP = 5 * 8
+#: Each cell's sea (t, eta, force), kept for the replay while the records are in memory.
+_SEA_BYTES_PER_STEP = 3 * 8
 #: With the records in files: the force record, and half as much again for the buffers and
 #: the replay's arrays.
 _SPILLED_BYTES_PER_STEP = 12
@@ -238,24 +246,26 @@ def _run_group(cells: Sequence[Mapping[str, Any]], keep: Any = _metrics_only) ->
     B = len(cells)
     plants = [replace(params, m1=params.m1 * (1.0 + c.get("m1_error", 0.0))) for c in cells]
     steps = round(duration / dt) + 1
+    per_cell = _BYTES_PER_STEP + (_KALMAN_BYTES_PER_STEP if estimator == "kalman" else 0)
+    spilling = B * (per_cell + _SEA_BYTES_PER_STEP) * steps > TASK_MEMORY
     force = np.empty((steps, B))
-    for j, c in enumerate(cells):  # the seas: their force records only (bolt.run remakes them)
+    seas: list[Any] = []
+    for j, c in enumerate(cells):
         sea = waves.irregular_sea(
             waves.SeaState(c["hs"], c["tp"]), duration, dt, seed=c["seed"], k1=params.k1
         )
         force[:, j] = sea.force
+        # kept for the replay while the records are in memory; else bolt.run makes it again
+        seas.append(None if spilling else sea)
         del sea
     kwargs = {"disturbance": "known"} if estimator != "quasi-static" else {}
     flt = bolt.safety_filter(pc, solver=first["solver"], **kwargs)
     observers, record, observer = {}, ["x", "u", "u_nominal", "w", "status"], None
-    per_cell = _BYTES_PER_STEP
     if estimator == "kalman":
         observer = _KalmanObserver(cells, plants, pc, flt, dt)
         observers = {1: observer.batch_observer()}
         record += ["x_hat", "w_hat"]
-        per_cell += _KALMAN_BYTES_PER_STEP
     with tempfile.TemporaryDirectory(prefix="cbfkit-batch-") as folder:
-        spill = folder if B * per_cell * steps > TASK_MEMORY else None
         t0 = time.perf_counter()
         batch = cbfkit.simulate_batch(
             bolt.plant(params),
@@ -269,7 +279,7 @@ def _run_group(cells: Sequence[Mapping[str, Any]], keep: Any = _metrics_only) ->
             groups=np.repeat([0, 1], B),
             observers=observers,
             record=record,
-            spill=spill,
+            spill=folder if spilling else None,
         )
         wall = (time.perf_counter() - t0) / (2 * B)
         memo = _Memo()
@@ -288,10 +298,12 @@ def _run_group(cells: Sequence[Mapping[str, Any]], keep: Any = _metrics_only) ->
                     options,
                     checks,
                     memo,
+                    seas[j],
                 )
             except _Mismatch:
                 report = None
             out.append(None if report is None else keep(report))
+            seas[j] = None
             del served, report  # a cell's trajectories go once its metrics are out
         batch.close()
     return out
@@ -306,12 +318,14 @@ def _replay(
     options: Mapping[str, Any],
     observed: _CellChecks | None = None,
     memo: _Memo | None = None,
+    sea: Any = None,
 ) -> cbfkit.Report:
     """``bolt.run(**options)`` (plant ``plant_params``) with its simulations served from the
     batch: the run's own code computes every metric, so they are its metrics by construction.
 
-    While it runs, ``bolt.safety_filter`` returns the batch's filter for the arguments it was
-    built with, and ``cbfkit.simulate`` the member that the batch simulated for the same plant,
+    While it runs, ``waves.irregular_sea`` returns ``sea`` (when given) for the arguments it
+    was made with, ``bolt.safety_filter`` the batch's filter for the arguments it was built
+    with, and ``cbfkit.simulate`` the member that the batch simulated for the same plant,
     controller, start, duration and disturbance record (and, for the Kalman loop, sensors,
     estimator and margin as the batch had them: ``observed``); any other call raises
     :class:`_Mismatch` (the cell then runs for real). With ``memo``, the builders of the
@@ -327,6 +341,16 @@ def _replay(
     from . import bolt
 
     pc, solver0, kwargs = built
+
+    def irregular_sea(state: Any, duration: float, dt: float, **kw: Any) -> Any:
+        if (state, duration, dt, kw) != (
+            sea.sea,
+            sea.duration,
+            sea.dt,
+            {"seed": sea.seed, "k1": plant_params.k1},
+        ):
+            raise _Mismatch(f"irregular_sea({state}, {duration}, {dt}, {kw})")
+        return sea
 
     def safety_filter(params: Any, solver: str = "auto", **kw: Any) -> Any:
         # the controller's parameters: the batch's, with the plant's m1 (added-mass cells)
@@ -359,6 +383,8 @@ def _replay(
         (bolt, "safety_filter", safety_filter),
         (cbfkit, "simulate", simulate),
     ]
+    if sea is not None:
+        swaps.append((waves, "irregular_sea", irregular_sea))
     if memo is not None:  # the builders of the loop's parts, each built once per group
         swaps += [
             (bolt, name, memo.wrap(name, getattr(bolt, name)))

@@ -154,11 +154,9 @@ def test_support_of_the_batched_runner():
     assert not added.supports({**base, "m1_error": 0.1})
     assert added.supports({**base, "m1_error": 0.1, "estimator": "quasi-static"})
     # the records go to files when they do not fit: a task is bounded by its force records
-    # (8 B a step and cell, with as much again for the replay), 600 s cells: 55 a task
-    steps = 600_001
-    assert bolt_batch.run_batch.max_cells({**base, "duration": 600.0}) == (
-        bolt_batch.TASK_MEMORY // (16 * steps)
-    )
+    # (8 B a step and cell, counted as 12 with the buffers): 74 cells of 600 s a task
+    assert bolt_batch.run_batch.max_cells({**base, "duration": 600.0}) == 74
+    assert bolt_batch.run_batch.max_cells({**base, "duration": 60.0}) == 745
 
 
 def test_adaptation_batches_only_the_algorithm_it_reproduces(monkeypatch):
