@@ -147,7 +147,10 @@ def test_support_of_the_batched_runner():
     not a QP backend, nor the added-mass scenario's Kalman loop."""
     base = bolt.scenario.defaults()
     assert bolt_batch.run_batch.supports(base)  # the default: kalman
-    assert bolt_batch.run_batch.supports({**base, "adapt_k2": True})
+    # adapt_k2 while bolt's adaptation is the code the batch reproduces (next test)
+    assert bolt_batch.run_batch.supports({**base, "adapt_k2": True}) == (
+        bolt_batch.adaptation_reproduced()
+    )
     assert not bolt_batch.run_batch.supports({**base, "solver": "daqp"})
     assert not bolt_batch.run_batch.supports({**base, "estimator": "true", "adapt_k2": True})
     added = bolt_batch.added_mass.run_batch
@@ -160,20 +163,22 @@ def test_support_of_the_batched_runner():
 
 
 def test_adaptation_batches_only_the_algorithm_it_reproduces(monkeypatch):
-    """adapt_k2 cells batch while bolt's adaptation code is the one the batch reproduces; any
-    change to it sends them to bolt.run one at a time."""
+    """adapt_k2 cells batch while bolt's adaptation code has the fingerprint the batch was
+    written for; any other sends them to bolt.run one at a time."""
     cell = {**bolt.scenario.defaults(), "adapt_k2": True}
-    assert bolt_batch.adaptation_reproduced()
-    assert bolt_batch.run_batch.supports(cell)
-    monkeypatch.setattr(bolt_batch, "_ADAPTATION_REPRODUCED", "0" * 16)
-    bolt_batch.adaptation_reproduced.cache_clear()
-    try:
-        assert not bolt_batch.adaptation_reproduced()
-        assert not bolt_batch.run_batch.supports(cell)
-        assert bolt_batch.run_batch.supports({**cell, "adapt_k2": False})
-        assert bolt_batch.run_batch([{**cell, "duration": 2.0}]) == [None]
-    finally:
+    here = bolt_batch._adaptation_source()
+    assert len(here) == 16 and here == bolt_batch._adaptation_source()  # deterministic
+    for fingerprint, batched in ((here, True), ("0" * 16, False)):
+        monkeypatch.setattr(bolt_batch, "_ADAPTATION_REPRODUCED", fingerprint)
         bolt_batch.adaptation_reproduced.cache_clear()
+        try:
+            assert bolt_batch.adaptation_reproduced() is batched
+            assert bolt_batch.run_batch.supports(cell) is batched
+            assert bolt_batch.run_batch.supports({**cell, "adapt_k2": False})
+            if not batched:
+                assert bolt_batch.run_batch([{**cell, "duration": 2.0}]) == [None]
+        finally:
+            bolt_batch.adaptation_reproduced.cache_clear()
 
 
 def test_observer_errors(seas):
