@@ -75,7 +75,10 @@ class RecursiveLeastSquares:
         K = Pphi / denom[..., None]
         err = yv - np.einsum("...i,...i->...", ph, self.theta)
         self.theta = self.theta + K * err[..., None]
-        self.P = (self.P - K[..., :, None] * Pphi[..., None, :]) / self.forgetting
+        if ph.shape[-1] == 1:  # one parameter: P / denom, as update_scalar (no cancellation)
+            self.P = self.P / denom[..., None, None]
+        else:
+            self.P = (self.P - K[..., :, None] * Pphi[..., None, :]) / self.forgetting
         self.samples += 1
         return self.theta
 
@@ -90,9 +93,12 @@ class RecursiveLeastSquares:
         phi, y = float(phi), float(y)
         th, P, lam = float(self.theta[0]), float(self.P[0, 0]), self.forgetting
         Pphi = P * phi
-        K = Pphi / (lam + phi * Pphi)
+        denom = lam + phi * Pphi
+        K = Pphi / denom
         th = th + K * (y - phi * th)
         self.theta = np.array([th])
-        self.P = np.array([[(P - K * Pphi) / lam]])
+        # (P - K Pphi) / lam = P / denom, without its cancellation (1e-3 of P lost at the
+        # first sample from a vague prior, P0 phi^2 ~ 1e13)
+        self.P = np.array([[P / denom]])
         self.samples += 1
         return th
