@@ -19,12 +19,20 @@ run, so each cell sees the same noise stream; the steady-state Kalman filter of 
 (:class:`_Kalman`) is the one ``bolt.kalman_estimator`` builds, its matrices stacked over the
 members (each cell's own wave-force model, hence its own gain); each row's robust margin is
 the cell's :class:`~cbfkit.estimation.RobustMargin` (constant for the Bolt's linear rows).
-With ``adapt_k2`` every member adapts its own stiffness (:class:`_Adaptive`): the
-:class:`~cbfkit.models.bolt.StiffnessEstimator` regression batched (one recursive least
-squares per member), and at each update the member's Kalman model re-linearised and its gain
-recomputed, its margin recomputed, and its k2 handed to the filter's rows as a per-member
-parameter (``BatchObserver``'s ``filter_params``: the rows are evaluated with one k2 per
-member), exactly when :class:`~cbfkit.models.bolt.AdaptiveStiffness` does it.
+With ``adapt_k2`` every member adapts its own stiffness (:class:`_Adaptive`), by the rules
+of :class:`~cbfkit.models.bolt.AdaptiveStiffness`: the
+:class:`~cbfkit.models.bolt.StiffnessEstimator` batched (:class:`_Stiffness`: one recursive
+least squares and running residual per member, the band-pass filters summed term by term as
+the single estimator's float kernels, so each member's k2 and std are its single estimator's
+bit for bit on the same measurements); every ``update_every`` each member's k2 std goes to its
+margin (:class:`_UncertainMargins`: the margin ``uncertain=[k2]``, its parameter gradients at
+each member's estimate and k2 in one vectorised call a step), and when the step-limited k2 in
+use moves, the member's Kalman model is re-linearised with the estimate moved so that the new
+model predicts the same measurements (``KalmanFilter.set_model(keep="outputs")`` of a scratch
+filter started from the member's estimate), its gain and margin recomputed, and its k2 handed
+to the filter's rows as a per-member parameter (``BatchObserver``'s ``filter_params``: the
+rows are evaluated with one k2 per member). The replay hands each cell's run the member's
+history (time, k2, std) and final std.
 
 Which cells batch: those whose options this runner knows (the Bolt scenario's, and
 ``m1_error`` for :data:`added_mass`), with an exact solver (``auto`` picks ``interval``).
@@ -47,12 +55,14 @@ rows do not contain m1 at all; the oracle's do).
 from __future__ import annotations
 
 import functools
+import math
 import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import sympy as sp
 
 import cbfkit
 from cbfkit.sweep import CellMetrics
@@ -108,7 +118,7 @@ _SPILLED_BYTES_PER_STEP = 12
 
 #: The fingerprint of the adaptation code :class:`_Adaptive` reproduces step for step
 #: (``bolt.AdaptiveStiffness`` and ``bolt.StiffnessEstimator``, :func:`_adaptation_source`).
-_ADAPTATION_REPRODUCED = "7eab2ed174bb80c5"
+_ADAPTATION_REPRODUCED = "fea0fc343897cfad"
 
 
 def _adaptation_source() -> str:
@@ -521,46 +531,74 @@ class _Kalman:
         return self.m["cov"]
 
 
+def _dot(S: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``S @ M.T`` for a batch of rows ``S`` (b, k), each output summed term by term from left
+    to right as the single filters' generated float kernels do (``Kernel.dot``: bitwise the
+    same sums; the band-pass filters of the stiffness regression amplify rounding)."""
+    out = S[:, :1] * M[:, 0]
+    for j in range(1, M.shape[1]):
+        out = out + S[:, j : j + 1] * M[:, j]
+    return out
+
+
 class _Stiffness:
-    """b :class:`bolt.StiffnessEstimator` regressions at once (the same band-pass filters, one
-    recursive least squares per member), updated as ``StiffnessEstimator.update`` does."""
+    """b :class:`bolt.StiffnessEstimator` at once (the same band-pass filters, one recursive
+    least squares and one running residual per member), updated as
+    ``StiffnessEstimator.update`` does; :attr:`k2` and :attr:`std` are each member's posterior
+    (design prior and regression weighted by their precision)."""
 
     def __init__(self, estimators: Sequence[Any]) -> None:
         from cbfkit.estimation import RecursiveLeastSquares
 
         e = estimators[0]
-        self.Ad, self.Bd = e._Ad, e._Bd
-        self.AdT, self.BdT, self.CT = e._AdT, e._BdT, e._CT
+        self.Ad, self.Bd, self.C = e._Ad, e._Bd, e._C
         self.settle, self.decimate = e._settle, e.decimate
         self.rls = RecursiveLeastSquares(
             np.stack([s._rls.theta for s in estimators]), forgetting=e._rls.forgetting
         )
         self.rls.P = np.stack([s._rls.P for s in estimators])
         self.s = np.zeros((len(estimators), self.Ad.shape[0]))
+        self.s2 = np.full(len(estimators), np.nan)  # running mean square residual [N^2]
+        self.indep = e._indep
+        self.k2_0 = np.array([s.k2_0 for s in estimators])
+        self.std_prior = np.array([s.std_prior for s in estimators])
         self.count = 0
+        self._posterior()
 
-    @property
-    def k2(self) -> np.ndarray:
-        return self.rls.theta[:, 0]
+    def _posterior(self) -> None:
+        """Each member's ``(k2, std)`` as ``StiffnessEstimator._posterior`` computes them."""
+        i0 = 1.0 / self.std_prior**2
+        if self.rls.samples < 2:
+            i1 = np.zeros_like(i0)
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                i1 = np.where(self.s2 > 0.0, self.indep / (self.rls.P[:, 0, 0] * self.s2), 0.0)
+        self.k2 = (i0 * self.k2_0 + i1 * self.rls.theta[:, 0]) / (i0 + i1)
+        self.std = 1.0 / np.sqrt(i0 + i1)
 
-    def update(self, Y: np.ndarray) -> np.ndarray:
+    def update(self, Y: np.ndarray) -> None:
         V = np.ascontiguousarray(Y[:, [2, 0, 3]])  # (F_m, x2, a1), the single update's order
-        mul = _Kalman._mul  # per member, the single update's vector-matrix products
         if self.count == 0:  # each starts at rest on its first sample
             eye = np.eye(self.Ad.shape[0])
             self.s = np.stack([np.linalg.solve(eye - self.Ad, self.Bd @ v) for v in V])
-        self.s = mul(self.s, self.AdT) + mul(V, self.BdT)
+        self.s = _dot(self.s, self.Ad) + _dot(V, self.Bd)
         self.count += 1
         if self.count >= self.settle and self.count % self.decimate == 0:
-            F = mul(self.s, self.CT)
-            self.rls.update((F[:, 2] - F[:, 1])[:, None], F[:, 0])
-        return self.k2
+            F = _dot(self.s, self.C)
+            phi = F[:, 2] - F[:, 1]
+            e = F[:, 0] - phi * self.rls.theta[:, 0]  # the a-priori residual
+            lam = self.rls.forgetting
+            self.s2 = np.where(np.isnan(self.s2), e * e, lam * self.s2 + (1.0 - lam) * e * e)
+            self.rls.update(phi[:, None], F[:, 0])
+            self._posterior()
 
 
 class _Adaptive:
     """b :class:`bolt.AdaptiveStiffness` at once: the Kalman filters and the stiffness
-    regressions of the members, and at each update (the same steps, the same clipping) each
-    member's new k2 pushed to its Kalman model, its margin and its rows (``filter_params``)."""
+    estimates of the members, and every ``update_every`` (the same rules: the clipping, the
+    step limit, the move only beyond the estimate's std) each member's k2 std sent to its
+    margin and, when its k2 moves, the new k2 pushed to its Kalman model (the estimate moved
+    as ``keep`` says), its margin and its rows (``filter_params``)."""
 
     def __init__(
         self,
@@ -568,40 +606,74 @@ class _Adaptive:
         stiffness: _Stiffness,
         template: Any,
         scratch: Sequence[Any],
-        margins: _Margins,
+        margins: _UncertainMargins,
     ) -> None:
         from . import bolt
 
         self.kalman, self.stiffness, self.margins = kalman, stiffness, margins
-        self.scratch = list(scratch)  # per member, a KalmanFilter to compute new gains with
+        self.scratch = list(scratch)  # per member, a KalmanFilter to compute new models with
         self.lin = template.lin
-        self.every, self.warm = template._every, template._warm
+        self.every, self.tol, self.max_step = template._every, template._tol, template._max_step
+        self.keep = template.keep
         self.design = template._k2_design
         self.k = 0
         b = len(scratch)
         self.k2 = np.full(b, float(template.k2))
-        self.history: list[list[tuple[float, float]]] = [
-            [(0.0, float(template.k2))] for _ in range(b)
+        self.std = stiffness.std.copy()
+        self.history: list[list[tuple[float, float, float]]] = [
+            [(0.0, float(self.k2[i]), float(self.std[i]))] for i in range(b)
         ]
+        self.margins.set_std(self.std)
         self.filter_params = {str(bolt.symbols.k2): self.k2}
         self.n, self.q = kalman.n, kalman.q
 
     def correct(self, Y: np.ndarray) -> None:
+        self.kalman.correct(Y)
+        self.stiffness.update(Y)
+        self.k += 1
+        if self.k % self.every == 0:
+            self._adapt()
+
+    def _adapt(self) -> None:
+        """``AdaptiveStiffness._adapt`` for each member, on its floats."""
+        est, sd = self.stiffness.k2.tolist(), self.stiffness.std.tolist()
+        lo, hi = 0.5 * self.design, 2.0 * self.design
+        changed = False
+        for i in range(len(self.k2)):
+            k2, std = est[i], sd[i]
+            if not (math.isfinite(k2) and math.isfinite(std)):
+                continue
+            k2 = min(max(k2, lo), hi)
+            used = float(self.k2[i])
+            step = self.max_step * used
+            k2_used = used + min(max(k2 - used, -step), step)
+            moved = abs(k2_used - used) > max(self.tol * used, std)
+            if moved:
+                self._push(i, k2_used)
+            std = math.hypot(std, k2 - float(self.k2[i]))
+            if std != self.std[i]:
+                self.std[i] = std
+                changed = True
+            if moved or std != self.history[i][-1][2]:
+                self.history[i].append((self.k * self.kalman.dt, float(self.k2[i]), std))
+        if changed:
+            self.margins.set_std(self.std)
+
+    def _push(self, i: int, k2: float) -> None:
+        """Member ``i``'s new k2: its Kalman model (``KalmanFilter.set_model`` of its scratch
+        filter, started from the member's estimate), its margin and its rows."""
         from . import bolt
 
-        self.kalman.correct(Y)
-        k2 = self.stiffness.update(Y)
-        self.k += 1
-        if self.k >= self.warm and self.k % self.every == 0:
-            lo, hi = 0.5 * self.design, 2.0 * self.design
-            for i in np.flatnonzero(np.isfinite(k2)).tolist():
-                v = min(max(float(k2[i]), lo), hi)
-                self.lin.update_params({bolt.symbols.k2: v})
-                self.scratch[i].set_model(self.lin.at(np.zeros(4)))
-                self.kalman.load(i, self.scratch[i])
-                self.k2[i] = v
-                self.margins.update(i, v, self.kalman.m["cov"][i])
-                self.history[i].append((self.k * self.kalman.dt, v))
+        kf = self.scratch[i]
+        kf._z, kf._u = self.kalman.z[i].copy(), self.kalman._u[i].copy()
+        kf._zl = kf._ul = kf._pending = None
+        kf._corrected = True  # the update comes after the correct of the step
+        self.lin.update_params({bolt.symbols.k2: k2})
+        kf.set_model(self.lin.at(np.zeros(4)), keep=self.keep)
+        self.kalman.load(i, kf)
+        self.kalman.z[i] = kf._z
+        self.k2[i] = k2
+        self.margins.update(i, k2, self.kalman.m["cov"][i])
 
     def predict(self, U: np.ndarray) -> None:
         self.kalman.predict(U)
@@ -636,26 +708,83 @@ class _Margins:
         z = np.zeros
         return np.asarray(self.margin(z(4), z(1), z(1), cov), dtype=float).copy()
 
+    def __call__(self, X_hat: Any, U_prev: Any, W_hat: Any, covariance: Any) -> np.ndarray:
+        return self.values
+
+
+class _UncertainMargins:
+    """Each member's :class:`~cbfkit.estimation.RobustMargin` declared ``uncertain=[k2]`` at
+    its k2, its covariance and its k2 std: ``floor + kappa sqrt(v + (g sigma)^2)``, the state
+    part ``v`` (constant gradients: linear rows) per member and model, the parameter gradients
+    ``g`` at each member's estimate and k2 in one vectorised call per step (the expressions of
+    the margin's own generated function)."""
+
+    def __init__(self, margin: Any, covariances: np.ndarray, k2: float) -> None:
+        from cbfkit import codegen
+        from cbfkit.symbolic.lie import hocbf_row
+
+        from . import bolt
+
+        if not margin.constant or list(margin.uncertain) != [bolt.symbols.k2]:
+            raise cbfkit.ParameterError(
+                "the batched adaptive loop needs constant row gradients (linear rows) and a "
+                f"margin uncertain in k2 only; got uncertain={list(margin.uncertain)}."
+            )
+        system = margin.system
+        xs, us, ws = list(system.states), list(system.inputs), list(system.disturbances)
+        pgrads = []
+        for b in margin.barriers:  # the rows as RobustMargin differentiates them
+            row = hocbf_row(system, b)
+            r = row.Lf_psi + row.alpha_psi
+            r += sum((row.Lg_psi[j] * us[j] for j in range(len(us))), sp.Integer(0))
+            r += sum((row.Le_psi[j] * ws[j] for j in range(len(ws))), sp.Integer(0))
+            pgrads.append(r.diff(bolt.symbols.k2))
+        self.params = tuple(margin._params)
+        self._g = codegen.compile_batch(pgrads, [xs + us + ws + list(self.params)], batch=0)
+        self.margin, self.kappa, self.floor = margin, margin.kappa, margin.floor
+        b = len(covariances)
+        values = [system.params[s] for s in self.params]
+        self.P = np.tile(np.array(values, dtype=float)[:, None], (1, b))
+        self.k2_row = self.params.index(bolt.symbols.k2)
+        self.margin.update_params({bolt.symbols.k2: k2})
+        self.v = np.stack([self._state_variance(c) for c in covariances])
+        self.P[self.k2_row] = k2
+        self.sd = np.zeros(b)
+
+    def _state_variance(self, cov: np.ndarray) -> np.ndarray:
+        G = self.margin._G  # at the margin's current k2
+        return np.einsum("ij,jk,ik->i", G, np.asarray(cov, dtype=float), G)
+
+    def set_std(self, std: np.ndarray) -> None:
+        self.sd = np.asarray(std, dtype=float).copy()
+
     def update(self, i: int, k2: float, cov: np.ndarray) -> None:
         from . import bolt
 
         self.margin.update_params({bolt.symbols.k2: k2})
-        self.values[i] = self._at(cov)
+        self.v[i] = self._state_variance(cov)
+        self.P[self.k2_row, i] = k2
 
     def __call__(self, X_hat: Any, U_prev: Any, W_hat: Any, covariance: Any) -> np.ndarray:
-        return self.values
+        args = np.concatenate([X_hat.T, np.asarray(U_prev, dtype=float).T, W_hat.T, self.P])
+        g = self._g(args).T  # (b, nb)
+        var = np.maximum(self.v + (g * self.sd[:, None]) ** 2, 0.0)
+        return self.floor + self.kappa * np.sqrt(var)
 
 
 class _CellChecks:
     """What the replay of one Kalman cell checks ``bolt.run``'s simulation against (sensors,
     estimator, margin as the batch had them), and the member's adapted history to hand back."""
 
-    def __init__(self, levels: Any, gain: np.ndarray, kappa: float, history: Any) -> None:
+    def __init__(
+        self, levels: Any, gain: np.ndarray, kappa: float, history: Any, std: float = math.nan
+    ) -> None:
         self.levels, self.gain, self.kappa, self.history = levels, gain, kappa, history
+        self.std = std
 
     def serve(self, loop: Mapping[str, Any]) -> bool:
         """True if ``loop`` (``simulate``'s measurement, estimator and margin) is the batch's;
-        then an adaptive estimator gets the member's history."""
+        then an adaptive estimator gets the member's history and final k2 std."""
         from cbfkit.estimation import KalmanFilter, RobustMargin
 
         from . import bolt
@@ -672,9 +801,12 @@ class _CellChecks:
             and isinstance(margin, RobustMargin)
             and margin.kappa == self.kappa
             and isinstance(estimator, bolt.AdaptiveStiffness) == (self.history is not None)
+            # adapting, the margin also covers the k2 std (and only then)
+            and list(margin.uncertain) == ([bolt.symbols.k2] if self.history is not None else [])
         )
         if ok and self.history is not None:
             estimator.history = list(self.history)  # what the adapted run recorded
+            estimator.std = self.std
         return ok
 
 
@@ -712,10 +844,15 @@ class _KalmanObserver:
             ]
         )
         self.kalman = _Kalman(filters)
-        self.margins = _Margins(RobustMargin.for_filter(flt, self.kappa), self.kalman.m["cov"])
+        self.margins: _Margins | _UncertainMargins
         self.estimator: Any = self.kalman
         self.adaptive: _Adaptive | None = None
-        if first["adapt_k2"]:
+        if not first["adapt_k2"]:
+            margin = RobustMargin.for_filter(flt, self.kappa)
+            self.margins = _Margins(margin, self.kalman.m["cov"])
+        else:  # the margin also covers the k2 estimate's std, as bolt.closed_loop's
+            margin = RobustMargin.for_filter(flt, self.kappa, uncertain=[bolt.symbols.k2])
+            self.margins = _UncertainMargins(margin, self.kalman.m["cov"], pc.k2)
             lin = bolt.linearisation(pc)
             stiff = [bolt.StiffnessEstimator(pc.k2, dt) for _ in cells]
             template = bolt.AdaptiveStiffness(filters[0], lin, stiff[0])
@@ -731,8 +868,10 @@ class _KalmanObserver:
         return BatchObserver(self.sensors, self.estimator, self.margins)
 
     def checks(self, j: int) -> _CellChecks:
-        history = self.adaptive.history[j] if self.adaptive is not None else None
-        return _CellChecks(self.levels, self.gains[j], self.kappa, history)
+        if self.adaptive is None:
+            return _CellChecks(self.levels, self.gains[j], self.kappa, None)
+        a = self.adaptive
+        return _CellChecks(self.levels, self.gains[j], self.kappa, a.history[j], float(a.std[j]))
 
 
 # --- the added-mass robustness scenario -----------------------------------------------------

@@ -142,6 +142,79 @@ def test_batched_kalman_cells_equal_bolt_run():
     assert len(set(errors)) == 3 and min(errors) > 0  # three different estimates
 
 
+def test_batched_adaptive_cells_equal_bolt_run():
+    """adapt_k2 cells (a 20 % wrong k2) run batched, each member adapting its own stiffness
+    (step-limited moves, the k2 std in its margin): every metric equals bolt.run."""
+    assert bolt_batch.adaptation_reproduced()
+    fixed = {"duration": 24.0, "dt": 2e-3, "adapt_k2": True, "k2_error": 0.2}
+    cells = [
+        {**bolt.scenario.defaults(), **fixed, "hs": hs, "seed": seed}
+        for hs, seed in ((1.0, 1), (2.0, 2))
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        got = bolt_batch.run_batch(cells)
+        runs = [bolt.run(**c) for c in cells]
+    for cell, run in zip(got, runs, strict=True):
+        assert cell is not None and cell.batched
+        want, have = _metrics(run), _metrics(cell)
+        assert sorted(want) == sorted(have) and len(want) > 40
+        for name, value in want.items():
+            assert have[name] == pytest.approx(value, rel=1e-6, nan_ok=True), name
+        # the model in use moved toward the true k2, by at most 5 % at each update from 21 s
+        # on (the regression's first data at 20 s): 4 updates, at 21, 22, 23 and 24 s
+        assert P.k2 * 1.2 * 0.95**4 <= have["cbf.k2_estimate"] < P.k2 * 1.2
+
+
+def test_batched_stiffness_estimates_equal_single_estimators():
+    """The batched regression gives each member the k2, std and regression of its own
+    StiffnessEstimator on the same measurements, bit for bit."""
+    rng = np.random.default_rng(3)
+    t = np.arange(2500) * DT
+    singles = [bolt.StiffnessEstimator(P.k2 * f, DT, settle=1.0) for f in (0.8, 1.0, 1.3)]
+    batched = bolt_batch._Stiffness(singles)
+    for k in range(len(t)):
+        Y = np.empty((3, 4))
+        for i, (k2, period) in enumerate(((5.5e5, 7.0), (6.0e5, 9.0), (6.6e5, 12.0))):
+            x1 = 0.3 * np.sin(2 * np.pi * t[k] / period)
+            x2 = 0.25 * np.sin(2 * np.pi * t[k] / period + 0.3)
+            a1 = -((2 * np.pi / period) ** 2) * x1
+            Y[i] = np.array([x2, 0.0, k2 * (x1 - x2), a1]) + rng.normal(0.0, [1e-3, 0, 50.0, 1e-2])
+        batched.update(Y)
+        for s, y in zip(singles, Y, strict=True):
+            s.update(y.tolist())
+    assert singles[0].samples > 100  # the regression ran
+    assert batched.k2.tolist() == [s.k2 for s in singles]
+    assert batched.std.tolist() == [s.std for s in singles]
+    assert batched.rls.theta[:, 0].tolist() == [s.k2_regression for s in singles]
+    # the regression's information came in: each std below its prior's
+    assert np.all(batched.std < [s.std_prior for s in singles])
+
+
+def test_batched_uncertain_margins_equal_robust_margin():
+    """Each member's margin (its k2, covariance, k2 std, estimate) is RobustMargin's with
+    uncertain=[k2]; a member's update changes its row only."""
+    flt = bolt.safety_filter(P, disturbance="known")
+    margin = RobustMargin.for_filter(flt, 2.5, uncertain=[bolt.symbols.k2])
+    cov = _kalman().covariance
+    covs = np.stack([cov, 2.0 * cov, 0.5 * cov])
+    batched = bolt_batch._UncertainMargins(margin, covs, P.k2)
+    std = np.array([9e4, 2e4, 0.0])
+    batched.set_std(std)
+    batched.update(1, 5.1e5, covs[1])
+    rng = np.random.default_rng(0)
+    X = bolt.equilibrium(P) + rng.normal(0.0, 0.2, (3, 4))
+    U, W = rng.normal(1e4, 1e4, (3, 1)), rng.normal(0.0, 3e5, (3, 1))
+    got = batched(X, U, W, None)
+    for i, k2 in enumerate((P.k2, 5.1e5, P.k2)):
+        single = RobustMargin.for_filter(flt, 2.5, uncertain=[bolt.symbols.k2])
+        single.update_params({bolt.symbols.k2: k2})
+        single.set_parameter_std({"k2": std[i]})
+        want = single.floats(X[i].tolist(), U[i].tolist(), W[i].tolist(), covs[i])
+        assert got[i] == pytest.approx(want, rel=1e-12)
+    assert got[1].tolist() != got[0].tolist()
+
+
 def test_support_of_the_batched_runner():
     """What batches: every estimator with an exact solver, adapt_k2 with the Kalman loop;
     not a QP backend, nor the added-mass scenario's Kalman loop."""

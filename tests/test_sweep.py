@@ -197,8 +197,8 @@ def test_adaptive_kalman_sweep_equals_cbfkit_run(tmp_path, cluster):
         progress=False,
         figures=False,
     )
-    # batched while the adaptation code is the one the batch reproduces (else run singly)
-    assert (ds["batched"].values == bolt_batch.adaptation_reproduced()).all()
+    # batched: the batch reproduces bolt's adaptation
+    assert bolt_batch.adaptation_reproduced() and ds["batched"].values.all()
     k2 = ds["k2_estimate"].sel(controller="cbf").values
     assert np.all(k2 != bolt.Params().k2 * 1.2) and len(np.unique(k2)) == 4  # each adapted
     for hs, seed in itertools.product([1.0, 2.0], [1, 2]):
