@@ -191,6 +191,23 @@ def test_batched_stiffness_estimates_equal_single_estimators():
     assert np.all(batched.std < [s.std_prior for s in singles])
 
 
+def test_one_parameter_regression_keeps_its_covariance_from_a_vague_prior():
+    """The stiffness regression starts from P0 phi^2 ~ 1e13: its P after a sample is
+    P0 / (lambda + phi^2 P0) to rounding (the form (P - K P phi) / lambda lost ~1e-3 of it,
+    which made an adapted run's k2 std depend on the last bits of its measurements)."""
+    from cbfkit.estimation import RecursiveLeastSquares
+
+    P0, lam = (6e5 / 1e-2) ** 2, 0.9996
+    for phi in (0.05, 0.05 * (1 + 2**-52), -0.031):
+        single = RecursiveLeastSquares([6e5], P0=P0, forgetting=lam)
+        batched = RecursiveLeastSquares([[6e5], [6e5]], P0=P0, forgetting=lam)
+        single.update_scalar(phi, 5e5 * phi)
+        batched.update(np.full((2, 1), phi), np.full(2, 5e5 * phi))
+        want = P0 / (lam + phi * phi * P0)
+        assert single.P[0, 0] == pytest.approx(want, rel=1e-14)
+        assert batched.P[:, 0, 0].tolist() == [single.P[0, 0]] * 2
+
+
 def test_batched_uncertain_margins_equal_robust_margin():
     """Each member's margin (its k2, covariance, k2 std, estimate) is RobustMargin's with
     uncertain=[k2]; a member's update changes its row only."""
