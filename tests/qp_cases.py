@@ -385,12 +385,15 @@ def violation_of(case: Case, u, rows=None) -> float:
 
 
 def least_violation(case: Case, rows=None) -> tuple[float, np.ndarray]:
-    """The least violation within the bounds, and an input achieving it (to 1e-12 relative).
+    """The least violation within the bounds, and an input achieving it (to 1e-9 relative).
 
     Solved as ``min ||t||^2 + delta ||D (u - u_c)||^2  s.t.  A_n u + c_n + t >= 0``, bounds,
-    exactly; ``u_c`` is the nominal clipped to the bounds and ``delta`` a tiny weight that makes
-    the problem strictly convex (it raises the violation by at most ``delta |D(u - u_c)|^2``,
-    an upper bound on the least violation that is never below it).
+    exactly; ``delta`` is a tiny weight that makes the problem strictly convex. It raises the
+    violation by at most ``delta |D(u - u_c)|^2`` (an upper bound on the least violation, never
+    below it), which is large when the centre ``u_c`` is far from the least-violating set (a
+    huge nominal): so the centre starts at the nominal clipped to the bounds and is moved to
+    each answer in turn, with ``delta`` 1e3 times smaller each time, until that bound is below
+    1e-9 of the violation (the solves are exact, so a tiny ``delta`` loses no accuracy).
     """
     m = case.m
     rows = list(range(case.nb)) if rows is None else list(rows)
@@ -403,15 +406,22 @@ def least_violation(case: Case, rows=None) -> tuple[float, np.ndarray]:
     delta = 1e-9 / size
     nz = m + nr
     H = np.zeros((nz, nz))
-    H[:m, :m] = 2 * delta * np.diag(D**2)
     H[m:, m:] = 2 * np.eye(nr)
-    q = np.concatenate([-2 * delta * D**2 * uc, np.zeros(nr)])
     G = np.hstack([-An, -np.eye(nr)])
     Gb, hb = _bound_rows(case.lo, case.hi, nz, list(range(m)))
-    ans = qp_exact(H, q, np.vstack([G, *([np.array(Gb)] if Gb else [])]), np.concatenate([cn, hb]))
-    assert ans is not None, "the least-violation problem is always feasible"
-    u = ans.zf[:m]
-    return violation_of(case, u, rows), u
+    G = np.vstack([G, *([np.array(Gb)] if Gb else [])])
+    h = np.concatenate([cn, hb])
+    for _ in range(12):
+        H[:m, :m] = 2 * delta * np.diag(D**2)
+        q = np.concatenate([-2 * delta * D**2 * uc, np.zeros(nr)])
+        ans = qp_exact(H, q, G, h)
+        assert ans is not None, "the least-violation problem is always feasible"
+        u = ans.zf[:m]
+        v = violation_of(case, u, rows)
+        if delta * float(np.sum((D * (u - uc)) ** 2)) <= 1e-9 * v:
+            break
+        uc, delta = u, delta * 1e-3  # exact arithmetic: a tiny weight costs no accuracy
+    return v, u
 
 
 # --- what a result may and may not be -----------------------------------------------------------

@@ -991,16 +991,7 @@ def test_psi_and_active_names_rows_system(solver):
 
 
 @pytest.mark.parametrize("on_infeasible", ["raise", "status"])
-def test_call_equals_solve_u(solver_1d, bolt_plant, bolt_symbols, on_infeasible, request):
-    if solver_1d == "clarabel" and on_infeasible == "raise":
-        request.applymarker(
-            pytest.mark.xfail(
-                strict=True,
-                reason="known defect (open): on one seeded Bolt state Clarabel and the reference "
-                "both claim infeasibility that the least-violation phase cannot certify, so "
-                "the step raises SolverError instead of InfeasibleError",
-            )
-        )
+def test_call_equals_solve_u(solver_1d, bolt_plant, bolt_symbols, on_infeasible):
     flt = bolt_filter(
         bolt_plant,
         bolt_symbols,

@@ -250,7 +250,12 @@ def test_solve_batch_matches_exact_reference(case, shifts):
         for d in shifts
     ]
     X = np.stack([b.state() for b in batch])
+    note(
+        f"A={case.A.tolist()}, c={[b.c.tolist() for b in batch]}, k={case.k.tolist()}, "
+        f"P={case.P.tolist()}, lo={case.lo.tolist()}, hi={case.hi.tolist()}"
+    )
     refs = [reference(b) for b in batch]
+    note(f"references: {refs}")
     found: list[str] = []
     for solver in SOLVERS:
         if not case.applies(solver):

@@ -139,13 +139,16 @@ class QPSolver:
         """The least-violation phase (module docstring, step 3); None when it found nothing."""
         cn = self.canon
         cn.uncap()
-        v1 = self._phase1_point(log)
-        if v1 is None:
-            return None
         M = self.kkt.M  # filled by certify, or now
         M[:, : self.m] = A
-        if not self.layout.na:
-            v1 = self._polish_lv(A, c, v1)
+        v1 = self._exact_lv(c)
+        if v1 is None:  # the exact phase did not converge: the phase-1 solver's point
+            log.append("exact least-violation phase: no answer")
+            v1 = self._phase1_point(log)
+            if v1 is None:
+                return None
+            if not self.layout.na:
+                v1 = self._polish_lv(A, c, v1)
         viol = np.maximum(-(M @ v1 + c), 0.0)
         if cn.void.any():  # void rows: their violation is fixed, whatever the input
             viol[cn.void] = np.maximum(-c[cn.void], 0.0)
@@ -161,29 +164,74 @@ class QPSolver:
             cert = self.kkt.certify(k, A, c2, v1)
         if cert is None:  # the exact active-set iteration on the relaxed rows, from kb
             cert = self.kkt.certify(k, A, c2, self._start())
+        M[:, : self.m] = A
+        margin = self._farkas_margin(c, v1, viol)
+        if margin <= LV_RTOL:
+            # no certificate of infeasibility beyond the phase-1 accuracy: is there a verified
+            # optimum (from the least-violating point the QP prefers, or from kb)?
+            for start in (cert.v if cert is not None else v1, self._start()):
+                opt = self.kkt.certify(k, A, c, start)
+                if opt is not None:
+                    return self._result(opt, Status.FILTERED, iters, t0)
+        if margin > FEAS_RTOL:
+            if cert is None:  # the least-violating point itself (not the QP's preferred one)
+                log.append(f"least-violation phase: relaxed QP {raw!r}, not verified")
+                cert = self._lv_point(c, v1)
+            return self._result(cert, Status.INFEASIBLE, iters, t0, "; ".join(log))
         if cert is None:
             log.append(f"least-violation phase: relaxed QP {raw!r}, not verified")
-            return None
-        M[:, : self.m] = A
-        r = M @ cert.v + c
-        sc = row_scale(M, c, cert.v)
-        worst = float(np.max(-r / np.maximum(sc, 1e-300), initial=-np.inf))
-        if worst <= LV_RTOL and not cn.any_void_bad:
-            # within the phase-1 solver's accuracy of feasible: is there a verified optimum?
-            cert2 = self.kkt.certify(k, A, c, cert.v)
-            if cert2 is not None:
-                return self._result(cert2, Status.FILTERED, iters, t0)
-        if worst > FEAS_RTOL or cn.any_void_bad:
-            # an inexact phase 1 can stop short of the least violation: a claim of infeasibility
-            # stands only if the exact active-set iteration from the projected nominal finds no
-            # verified optimum either (cheap, and only on steps about to be called infeasible)
-            if not cn.any_void_bad:
-                alt = self.kkt.certify(k, A, c, self._start())
-                if alt is not None:
-                    return self._result(alt, Status.FILTERED, iters, t0)
-            return self._result(cert, Status.INFEASIBLE, iters, t0, "; ".join(log))
         log.append("feasible to rounding, but the optimum was not verified")
         return None
+
+    def _farkas_margin(self, c: np.ndarray, v1: np.ndarray, viol: np.ndarray) -> float:
+        """How surely the rows and bounds admit no point, from the least-violating ``v1``.
+
+        The violations at an exact least-violating point give a Farkas certificate: with
+        ``y_i = viol_i / n_i^2 >= 0`` (``n_i`` the canonical row norms), the least-squares
+        optimality makes ``M^T y + w_lo - w_hi = 0`` with bound multipliers ``w >= 0`` (read
+        off ``-M^T y``; an entry on a side without a bound must vanish to rounding), and then
+        every point within the bounds has ``y^T (M v + c) <= c^T y - lo^T w_lo + hi^T w_hi``.
+        That value negative proves infeasibility. The margin is ``-value`` over the size of its
+        terms (``|c|^T y + |lo|^T w_lo + |hi|^T w_hi``): a property of the QP in the rows' own
+        units, not of any point, so a huge nominal's pull cannot hide a contradiction. 0 when
+        there is no certificate (no violation, or the stationarity fails).
+        """
+        K, cn = self.kkt, self.canon
+        y = viol / (cn.n * cn.n)
+        if not np.any(y > 0.0):
+            return 0.0
+        M = K.M
+        t = -(M.T @ y)  # = w_lo - w_hi
+        size = np.abs(M).T @ y
+        w_lo = np.where(t > 0.0, t, 0.0)
+        w_hi = np.where(t < 0.0, -t, 0.0)
+        loose = (~np.isfinite(K.lo) & (w_lo > 0.0)) | (~np.isfinite(K.hi) & (w_hi > 0.0))
+        if np.any(np.abs(t[loose]) > FEAS_RTOL * size[loose]):
+            return 0.0
+        w_lo[loose], w_hi[loose] = 0.0, 0.0
+        lo = np.where(np.isfinite(K.lo), K.lo, 0.0)
+        hi = np.where(np.isfinite(K.hi), K.hi, 0.0)
+        value = float(c @ y - lo @ w_lo + hi @ w_hi)
+        terms = float(np.abs(c) @ y + np.abs(lo) @ w_lo + np.abs(hi) @ w_hi)
+        return -value / terms if terms > 0.0 else 0.0
+
+    def _lv_point(self, c: np.ndarray, v: np.ndarray) -> Certified:
+        """``v`` as an INFEASIBLE answer: its violated and binding rows, its bounds."""
+        K = self.kkt
+        r = K.M @ v + c
+        rows = np.flatnonzero(r <= FEAS_RTOL * row_scale(K.M, c, v)).tolist()
+        lower = np.flatnonzero(v <= K.lo).tolist()
+        upper = np.flatnonzero(v >= K.hi).tolist()
+        return Certified(v, K._encode(rows, lower, upper), 0)
+
+    def _exact_lv(self, c: np.ndarray) -> np.ndarray | None:
+        """An exact least-violating point (rows' units), independent of the backend: the
+        least squares of the whitened violations ``(M v + c)_- / n_i`` within the bounds, by
+        :func:`least_violation_lsq` on the uncentred rows, so that its point has the smallest
+        terms and its violations (the Farkas multipliers, :meth:`_farkas_margin`) are exact to
+        the rows' rounding; None when it did not converge."""
+        K = self.kkt
+        return least_violation_lsq(K.M, c, self.canon.n, K.lo, K.hi)
 
     def _start(self) -> np.ndarray:
         """The start of the exact active-set iteration: the nominal projected onto the bounds,
@@ -366,3 +414,51 @@ class QPSolver:
             CBFKitWarning,
             stacklevel=4,
         )
+
+
+# --- the exact least violation --------------------------------------------------------------
+
+
+def least_violation_lsq(
+    M: np.ndarray, c: np.ndarray, n: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray | None:
+    """A minimiser ``v`` of ``sum_i (max(0, -(M_i v + c_i)) / n_i)^2`` over ``lo <= v <= hi``.
+
+    With a slack ``p_i >= 0`` per row it is the bounded linear least squares
+    ``min sum_i ((M_i v + c_i) / n_i - p_i)^2`` (at its optimum ``p_i`` closes every satisfied
+    row and is 0 on the violated ones), solved by the bounded-variable active-set method
+    (BVLS, scipy), which ends with an exact (minimum-norm) least-squares solve on its free set:
+    the point nearest the origin, whose rows have the smallest terms. The columns are
+    equilibrated; variables fixed by ``lo == hi`` are eliminated first.
+
+    Args:
+        M: Rows, shape (nr, nv). c: offsets, shape (nr,). n: row weights, shape (nr,), > 0.
+        lo, hi: Bounds of v, shape (nv,) (``-inf`` / ``inf`` allowed).
+
+    Returns:
+        ``v`` of shape (nv,) within the bounds, or None when BVLS did not converge.
+    """
+    from scipy.optimize import lsq_linear
+
+    nr, nv = M.shape
+    fixed = lo >= hi
+    F = np.flatnonzero(~fixed)
+    v = np.where(fixed, lo, 0.0)
+    Mn = M / n[:, None]
+    b = -c / n
+    if fixed.any():
+        b = b - Mn[:, fixed] @ lo[fixed]
+    col = np.linalg.norm(Mn[:, F], axis=0)
+    S = np.where(col > 0.0, 1.0 / np.where(col > 0.0, col, 1.0), 1.0)
+    B = np.hstack([Mn[:, F] * S, -np.eye(nr)])
+    xlo = np.concatenate([lo[F] / S, np.zeros(nr)])
+    xhi = np.concatenate([hi[F] / S, np.full(nr, np.inf)])
+    try:
+        res = lsq_linear(B, b, bounds=(xlo, xhi), method="bvls", tol=1e-13, max_iter=50 * (nv + nr))
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    x = np.asarray(res.x, dtype=np.float64)
+    if res.status < 1 or not np.all(np.isfinite(x)):
+        return None
+    v[F] = np.minimum(np.maximum(x[: F.size] * S, lo[F]), hi[F])
+    return v

@@ -163,12 +163,19 @@ class KKT:
         Bl = [int(j) for j in np.flatnonzero(v - lo <= vs)]
         Bu = [int(j) for j in np.flatnonzero(hi - v <= vs) if j not in Bl]
         v_in = v.copy()
-        feasible = False  # whether v is a feasible iterate (then steps keep it feasible)
+        # whether v is a feasible iterate: then the iteration is a primal active-set method
+        # (every step stays feasible, so it cannot wander off), else it first looks for a
+        # feasible point by adding the most violated constraint
+        feasible = bool(np.min(r / np.maximum(sc, 1e-300), initial=0.0) >= -FEAS_RTOL)
         for it in range(self.maxit):
-            for j, rows in self._linear:
-                if j not in Bl and j not in Bu and not any(i in W for i in rows):
-                    Bl.append(j)
-            sol = self._solve_eq(c, W, Bl, Bu, v)
+            # a zero-weight column none of whose rows is in the working set is pinned at its
+            # lower bound for this solve only: once one of its rows enters, the row sets it
+            pins = [
+                j
+                for j, rows in self._linear
+                if j not in Bl and j not in Bu and not any(i in W for i in rows)
+            ]
+            sol = self._solve_eq(c, W, Bl + pins, Bu, v)
             if sol is None:
                 return self._candidate(v_in, c)
             v_eq, lam, g, _eq = sol
@@ -246,15 +253,17 @@ class KKT:
             if W:
                 nM = np.abs(M[W] * self.S).max(axis=1)
                 cand += [(float(lam[i] * nM[i]), "row", i) for i in range(len(W))]
-            cand += [(float(g[j] * self.S[j]), "lo", j) for j in Bl]
+            cand += [(float(g[j] * self.S[j]), "lo", j) for j in Bl + pins]
             cand += [(float(-g[j] * self.S[j]), "hi", j) for j in Bu]
             neg = min(cand, default=(0.0, "", -1))
-            if neg[0] < -tol and (len(W) + len(Bl) + len(Bu) > 1):
+            if neg[0] < -tol and (len(W) + len(Bl) + len(pins) + len(Bu) > 1):
                 # a degenerate point (more active constraints than it needs) has many
                 # multipliers: ask whether any non-negative ones exist before moving
                 if self._nnls_ok(v, r, sc, g + (M[W].T @ lam if W else 0.0), tol):
                     neg = (0.0, "", -1)
             if neg[0] < -tol:
+                if neg[1] == "lo" and neg[2] in pins:
+                    return self._candidate(v_in, c)  # a column whose cost falls without end
                 if neg[1] == "row":
                     del W[neg[2]]
                 elif neg[1] == "lo":
@@ -382,8 +391,6 @@ class KKT:
             # lost to the size of the correction or of the nominal
             vref = v.copy()
             vref[F] = np.minimum(np.maximum(at[F], self.lo[F]), self.hi[F])
-            gq = SF * (Q[F] @ vref + f[F])  # scaled gradient at the centre
-            rc = -R * (c[rows] + M[rows] @ vref)
             Qs = SF[:, None] * Q[np.ix_(F, F)] * SF[None, :]
             # null-space method: MF^T = [Y Z] [R_; 0]; a nominal's huge pull along the rows'
             # normals then never mixes into the step along the rows
@@ -393,21 +400,31 @@ class KKT:
                 if float(np.abs(np.diag(Rw)).min()) <= 1e-12:
                     return None
                 Y, Z = Qfull[:, :nw], Qfull[:, nw:]
-                dY = np.linalg.solve(Rw.T, rc)
-                y = Y @ dY
             else:
                 Z = np.eye(nf)
-                y = np.zeros(nf)
-            if Z.shape[1]:
-                ZQZ = Z.T @ Qs @ Z
-                try:
-                    dZ = np.linalg.solve(ZQZ, -(Z.T @ (gq + Qs @ y)))
-                except np.linalg.LinAlgError:
+            ZQZ = Z.T @ Qs @ Z if Z.shape[1] else None
+            # a step much longer than the answer (from a far iterate, e.g. the unconstrained
+            # optimum of a huge nominal) loses the answer's digits to the centre's size: the
+            # same factorisations are applied again, centred on the answer (iterative
+            # refinement), until the centre is within a few times the answer's size
+            for _refine in range(3):
+                gq = SF * (Q[F] @ vref + f[F])  # scaled gradient at the centre
+                rc = -R * (c[rows] + M[rows] @ vref)
+                y = Y @ np.linalg.solve(Rw.T, rc) if nw else np.zeros(nf)
+                if ZQZ is not None:
+                    try:
+                        dZ = np.linalg.solve(ZQZ, -(Z.T @ (gq + Qs @ y)))
+                    except np.linalg.LinAlgError:
+                        return None
+                    y = y + Z @ dZ
+                if not np.all(np.isfinite(y)):
                     return None
-                y = y + Z @ dZ
-            if not np.all(np.isfinite(y)):
-                return None
-            v[F] = vref[F] + SF * y
+                vF = vref[F] + SF * y
+                far = float(np.abs(vref[F]).max(initial=0.0))
+                if far <= 4.0 * float(np.abs(vF).max(initial=0.0)) or not np.any(SF * y):
+                    break
+                vref[F] = vF
+            v[F] = vF
             if nw:
                 mu = np.linalg.solve(Rw, Y.T @ (Qs @ y + gq))
                 lam[keep] = R * mu
