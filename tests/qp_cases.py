@@ -384,6 +384,18 @@ def violation_of(case: Case, u, rows=None) -> float:
     return float(np.sum(np.maximum(0.0, -(An @ np.asarray(u, float) + cn)) ** 2))
 
 
+def violation_rounding(case: Case, u, rows=None) -> float:
+    """How far :func:`violation_of` at ``u`` may be from exact by rounding alone: each row's
+    value is known to ``8 eps`` of its terms (``|c_i| + sum_j |A_ij u_j|``), which moves its
+    squared normalised violation by at most ``2 t_i e_i + e_i^2``."""
+    rows = range(case.nb) if rows is None else rows
+    An, cn = normalised_rows(case, rows)
+    u = np.asarray(u, dtype=float)
+    e = 8 * np.finfo(float).eps * (np.abs(cn) + np.abs(An) @ np.abs(u))
+    t = np.maximum(0.0, -(An @ u + cn))
+    return float(np.sum(2 * t * e + e * e))
+
+
 def least_violation(case: Case, rows=None) -> tuple[float, np.ndarray]:
     """The least violation within the bounds, and an input achieving it (to 1e-9 relative).
 
@@ -393,7 +405,9 @@ def least_violation(case: Case, rows=None) -> tuple[float, np.ndarray]:
     below it), which is large when the centre ``u_c`` is far from the least-violating set (a
     huge nominal): so the centre starts at the nominal clipped to the bounds and is moved to
     each answer in turn, with ``delta`` 1e3 times smaller each time, until that bound is below
-    1e-9 of the violation (the solves are exact, so a tiny ``delta`` loses no accuracy).
+    1e-9 of the violation (the solves are exact, so a tiny ``delta`` loses no accuracy). The
+    violation returned is the exact ``sum t_i^2`` of the last solve, not the rows evaluated in
+    float64 at its input (at a 1e12 input that rounding alone is 1e-6 of the violation).
     """
     m = case.m
     rows = list(range(case.nb)) if rows is None else list(rows)
@@ -417,7 +431,7 @@ def least_violation(case: Case, rows=None) -> tuple[float, np.ndarray]:
         ans = qp_exact(H, q, G, h)
         assert ans is not None, "the least-violation problem is always feasible"
         u = ans.zf[:m]
-        v = violation_of(case, u, rows)
+        v = float(sum(t * t for t in ans.z[m:]))  # exact: at a 1e12 input the rows' rounding
         if delta * float(np.sum((D * (u - uc)) ** 2)) <= 1e-9 * v:
             break
         uc, delta = u, delta * 1e-3  # exact arithmetic: a tiny weight costs no accuracy
@@ -519,7 +533,8 @@ def problems(case: Case, res, ref: Reference | None = None) -> list[str]:
     if st is Status.INFEASIBLE and not ref.feasible:
         rows = np.flatnonzero(hard)
         v = violation_of(case, u, rows)
-        if v > ref.violation * (1 + 1e-6) + (ROW_RTOL * _row_scale(case)) ** 2:
+        slack = (ROW_RTOL * _row_scale(case)) ** 2 + violation_rounding(case, u, rows)
+        if v > ref.violation * (1 + 1e-6) + slack:
             out.append(f"{tag}: not least-violating: violation {v:.6g}, least {ref.violation:.6g}")
     return out
 

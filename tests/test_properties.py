@@ -214,13 +214,6 @@ def test_every_solver_hard_qp_matches_exact_reference(case):
     _check_all_solvers(case)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (open): with one hard row infeasible inside the bounds and a nominal "
-    "of ~1e8, PIQP and ProxQP stop at their iteration limits in both the step and the "
-    "least-violation phase, and the reference cannot certify the claim, so the step is FAILED "
-    "instead of a certified INFEASIBLE (minimal case in the failure message)",
-)
 @_settings(1)
 @given(case=cases(slack=True))
 def test_every_solver_slack_qp_matches_exact_l1_reference(case):
@@ -234,12 +227,6 @@ class _Row(NamedTuple):
     slack: np.ndarray
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (open): opposed rows (an equality) with weight diag(1e6, 1e-6) and a "
-    "nominal of 3e8: the infeasible answer through the generic quadprog path is not the least "
-    "violating one (violation 4.1e12 against 3.8e12)",
-)
 @_settings(2)
 @given(case=cases(slack=False), shifts=st.lists(_coef, min_size=1, max_size=4))
 def test_solve_batch_matches_exact_reference(case, shifts):
@@ -287,3 +274,86 @@ def test_reference_and_checks_catch_a_wrong_answer(solver):
     assert problems(case, res._replace(u=1.5 * res.u), ref)  # feasible, not optimal
     assert problems(case, res._replace(status=cbfkit.Status.INFEASIBLE), ref)
     assert problems(case, res._replace(status=cbfkit.Status.FAILED), ref)
+
+
+# --- regressions: the minimal cases the property tests found (issue 14) -----------------------
+
+_N1 = math.hypot(1.7e-3, 0.25e3)  # ||A_i D^-1|| of the ill-weighted opposed rows
+_A4 = [[0.1, -0.15], [-0.1, 0.15], [2.0, -0.5], [0.003, 0.0]]
+
+#: name -> (case, the hand-derived least violation, the least-violating input or None)
+REGRESSIONS = {
+    # PIQP/ProxQP at their iteration limits in the step and in the least-violation phase; the
+    # relaxed QP's only point (u = 0.5, slack 3.75) was lost by the active-set repair
+    "slack-hard-row-out-of-bounds-1e8": (
+        make_case([[1.0], [-1.5]], [-3.0, -3.0], [1.7e8], lo=[-0.5], hi=[0.5], rho=[INF, 100.0]),
+        2.5**2,
+        [0.5],
+    ),
+    # quadprog's regularised phase 1 returned u = 3e8 (violation 4e12): rows 1.7 u1 - 0.25 u2
+    # = a with violations 3.6 - a and 4.2 + a, least at a = 0.3 (3.9 each, over ||A D^-1||)
+    "opposed-rows-weight-1e6-1e-6-nominal-3e8": (
+        make_case(
+            [[1.7, -0.25], [-1.7, 0.25]],
+            [-3.6, -4.2],
+            [3e8, 0.0],
+            P=np.diag([1e6, 1e-6]),
+            lo=[-1.0, -INF],
+            hi=[INF, 5.0],
+        ),
+        2 * (3.9 / _N1) ** 2,
+        None,
+    ),
+    # the seeded Bolt state of test_call_equals_solve_u: row 1 needs u <= -8.85e4, the bounds
+    # u >= 0; the far centre of the relaxed solve cost its answer's digits
+    "bolt-row-beyond-lower-bound": (
+        make_case(
+            [[166.66666667], [-166.66666667]],
+            [32753388.22351182, -14753388.22351182],
+            [1e4],
+            lo=[0.0],
+            hi=[2e5],
+        ),
+        (14753388.22351182 / 166.66666667) ** 2,
+        [0.0],
+    ),
+    # rows 0 and 1 contradict by 0.5 (distance); the nominal's 1e12 pull made every backend's
+    # answer hold to 1e-9 of the rows' 1e11 terms: FILTERED with a row at -0.09
+    "contradiction-under-1e12-nominal": (
+        make_case(_A4, [0.05, -0.14013878188659973, -0.25, -0.001], [3e12, 3e11], lo=[-5, -1]),
+        2 * 0.25**2,
+        None,
+    ),
+    # rows 1e6 u >= -3e6 and 1e6 u <= -3000001 contradict by 1e-6 of their terms: INFEASIBLE
+    # (certified to rounding) or FILTERED are both right, FAILED is not
+    "marginal-contradiction-1e6-rows": (
+        make_case([[1e6], [-1e6], [-2.0]], [3e6, -3000001.0, -0.5], [-3.0]),
+        2 * (0.5e-6) ** 2,
+        [-3.0000005],
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(REGRESSIONS))
+def test_regression_cases_on_every_solver(name):
+    """Each minimal case: the exact reference reproduces the hand-derived least violation, and
+    every solver's answer passes ``problems`` (safe, least-violating, certified status)."""
+    case, least, u_lv = REGRESSIONS[name]
+    ref = reference(case)
+    assert not ref.feasible
+    assert ref.violation == pytest.approx(least, rel=1e-6)
+    found: list[str] = []
+    for solver in SOLVERS:
+        if not case.applies(solver):
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
+            res = case.build(solver).solve(case.state())
+        found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+        if name.startswith("marginal"):
+            continue
+        if res.status is not cbfkit.Status.INFEASIBLE:
+            found.append(f"{solver}: status {res.status}, expected INFEASIBLE ({res.message})")
+        elif u_lv is not None and not np.allclose(res.u, u_lv, rtol=1e-9, atol=1e-12):
+            found.append(f"{solver}: u = {res.u.tolist()}, the least-violating input {u_lv}")
+    assert not found, "\n".join(found)

@@ -40,7 +40,7 @@ from .backends import base
 from .canonical import Canonical
 from .problem import Layout
 from .result import QPResult, Status
-from .verify import FEAS_RTOL, KKT, Certified, row_scale
+from .verify import FEAS_RTOL, KKT, ROUND_RTOL, Certified, row_scale, rows_hold
 
 __all__ = ["QPSolver"]
 
@@ -89,6 +89,7 @@ class QPSolver:
         self.kkt = KKT(
             layout.P, layout.lb, layout.ub, layout.E, layout.weight, layout.cost, layout.lower
         )
+        self._E = np.ascontiguousarray(layout.E, dtype=np.float64)
         self._phase1: Any = None  # the least-violation backend, built on first use
         self._warned = False
         self.soft = bool(layout.slack_cols.size)
@@ -114,7 +115,7 @@ class QPSolver:
                 return self._failed(k, None, t0, iters, self._budget_reason(t0))
             if outcome == base.SOLVED:
                 cert = self.kkt.certify(k, A, c, cn.original(z))  # type: ignore[arg-type]
-                if cert is not None:
+                if cert is not None and rows_hold(A, self._E, c, cert.v, ROUND_RTOL):
                     return self._result(cert, Status.FILTERED, iters, t0)
                 log.append(f"{self.name}: {raw!r}, not verified in the rows' units")
             else:
@@ -174,6 +175,10 @@ class QPSolver:
                 if opt is not None:
                     return self._result(opt, Status.FILTERED, iters, t0)
         if margin > FEAS_RTOL:
+            log.append(
+                f"infeasible: the least violation has a Farkas certificate (margin {margin:.3g} "
+                "of its terms)"
+            )
             if cert is None:  # the least-violating point itself (not the QP's preferred one)
                 log.append(f"least-violation phase: relaxed QP {raw!r}, not verified")
                 cert = self._lv_point(c, v1)
@@ -191,29 +196,38 @@ class QPSolver:
         optimality makes ``M^T y + w_lo - w_hi = 0`` with bound multipliers ``w >= 0`` (read
         off ``-M^T y``; an entry on a side without a bound must vanish to rounding), and then
         every point within the bounds has ``y^T (M v + c) <= c^T y - lo^T w_lo + hi^T w_hi``.
-        That value negative proves infeasibility. The margin is ``-value`` over the size of its
-        terms (``|c|^T y + |lo|^T w_lo + |hi|^T w_hi``): a property of the QP in the rows' own
-        units, not of any point, so a huge nominal's pull cannot hide a contradiction. 0 when
-        there is no certificate (no violation, or the stationarity fails).
+        That value negative proves infeasibility. ``y`` is known to the rounding of the rows
+        at ``v1`` (``8 (nv + 1) eps`` of each row's terms): the stationarity and the value are
+        judged with that allowance, and the value must be negative beyond it and beyond
+        ``FEAS_RTOL`` of its terms. The margin is ``-value`` over the size of its terms
+        (``|c|^T y + |lo|^T w_lo + |hi|^T w_hi``): a property of the QP in the rows' own units,
+        not of any point, so a huge nominal's pull cannot hide a contradiction. 0 when there
+        is no certificate.
         """
         K, cn = self.kkt, self.canon
-        y = viol / (cn.n * cn.n)
+        M = K.M
+        n2 = cn.n * cn.n
+        y = viol / n2
         if not np.any(y > 0.0):
             return 0.0
-        M = K.M
+        dy = 8.0 * (K.nv + 1) * np.finfo(float).eps * row_scale(M, c, v1) / n2
         t = -(M.T @ y)  # = w_lo - w_hi
-        size = np.abs(M).T @ y
+        dt = np.abs(M).T @ dy
         w_lo = np.where(t > 0.0, t, 0.0)
         w_hi = np.where(t < 0.0, -t, 0.0)
         loose = (~np.isfinite(K.lo) & (w_lo > 0.0)) | (~np.isfinite(K.hi) & (w_hi > 0.0))
-        if np.any(np.abs(t[loose]) > FEAS_RTOL * size[loose]):
+        if np.any(np.abs(t[loose]) > dt[loose]):
             return 0.0
         w_lo[loose], w_hi[loose] = 0.0, 0.0
-        lo = np.where(np.isfinite(K.lo), K.lo, 0.0)
-        hi = np.where(np.isfinite(K.hi), K.hi, 0.0)
-        value = float(c @ y - lo @ w_lo + hi @ w_hi)
-        terms = float(np.abs(c) @ y + np.abs(lo) @ w_lo + np.abs(hi) @ w_hi)
-        return -value / terms if terms > 0.0 else 0.0
+        lo = np.where(np.isfinite(K.lo), np.abs(K.lo), 0.0)
+        hi = np.where(np.isfinite(K.hi), np.abs(K.hi), 0.0)
+        value = float(c @ y - np.where(np.isfinite(K.lo), K.lo, 0.0) @ w_lo)
+        value += float(np.where(np.isfinite(K.hi), K.hi, 0.0) @ w_hi)
+        terms = float(np.abs(c) @ y + lo @ w_lo + hi @ w_hi)
+        slack = float(np.abs(c) @ dy + (lo + hi) @ dt)
+        if not -value > slack + FEAS_RTOL * terms:
+            return 0.0
+        return -value / terms
 
     def _lv_point(self, c: np.ndarray, v: np.ndarray) -> Certified:
         """``v`` as an INFEASIBLE answer: its violated and binding rows, its bounds."""

@@ -27,11 +27,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from . import kernels
 
-__all__ = ["ACTIVE_RTOL", "DUAL_RTOL", "FEAS_RTOL", "KKT", "Certified", "row_scale"]
+__all__ = [
+    "ACTIVE_RTOL",
+    "DUAL_RTOL",
+    "FEAS_RTOL",
+    "KKT",
+    "ROUND_RTOL",
+    "Certified",
+    "row_scale",
+    "rows_hold",
+]
 
 #: A row holds when its residual is >= -FEAS_RTOL times the size of its own terms.
 FEAS_RTOL = 1e-9
@@ -39,11 +49,37 @@ FEAS_RTOL = 1e-9
 DUAL_RTOL = 1e-13
 #: A backend answer's row is read as active within this fraction of the row's terms.
 ACTIVE_RTOL = 1e-6
+#: A row below zero by more than this fraction of its terms is violated beyond the rounding of
+#: an exact solve (about 450 ulps): a verified answer with such a row is only feasible to
+#: FEAS_RTOL, and the pipeline asks the least-violation phase whether the rows contradict.
+ROUND_RTOL = 1e-13
 
 
 def row_scale(M: np.ndarray, c: np.ndarray, v: np.ndarray) -> np.ndarray:
     """The size of each row's own terms at ``v``: ``|c_i| + sum_j |M_ij v_j|``."""
     return np.abs(c) + np.abs(M) @ np.abs(v)
+
+
+@numba.njit(cache=True, nogil=True)
+def rows_hold(A: np.ndarray, E: np.ndarray, c: np.ndarray, v: np.ndarray, rtol: float) -> bool:
+    """Whether every row ``A_i u + E_i a + c_i`` (``v = (u, a)``) is ``>= -rtol`` times its
+    own terms ``|c_i| + sum_j |M_ij v_j|``."""
+    nr, m = A.shape
+    na = E.shape[1]
+    for i in range(nr):
+        r = c[i]
+        sc = abs(c[i])
+        for j in range(m):
+            t = A[i, j] * v[j]
+            r += t
+            sc += abs(t)
+        for j in range(na):
+            t = E[i, j] * v[m + j]
+            r += t
+            sc += abs(t)
+        if r < -rtol * sc:
+            return False
+    return True
 
 
 @dataclass(slots=True, eq=False)
@@ -235,8 +271,8 @@ class KKT:
                             W.append(worst)
                         fixed = Bl + Bu
                         if len(fixed) == self.nv:  # nothing free to move: release one variable
-                            j = max(fixed, key=lambda j: abs(M[worst, j]))
-                            (Bl if j in Bl else Bu).remove(j)
+                            jr = max(fixed, key=lambda i: abs(M[worst, i]))
+                            (Bl if jr in Bl else Bu).remove(jr)
                     elif vio_lo >= vio_hi:
                         Bl.append(jl)
                     else:
