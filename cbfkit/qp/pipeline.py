@@ -8,13 +8,16 @@ verified answer:
    then once cold: :meth:`cbfkit.qp.backends.base.Backend.attempt`);
 2. its answer is verified in the rows' own units, and polished to the exact optimum on its
    active set (:mod:`cbfkit.qp.verify`): only then is the status FILTERED or RELAXED;
-3. an infeasibility claim, a void row violated, or an answer that cannot be verified goes to
-   the least-violation phase: the least achievable violations are found by a second persistent
-   backend of the same kind (built on the first infeasible step, with one violation column per
-   row), the QP is re-solved with each row relaxed by exactly its violation, and the result is
-   verified like any answer. The QP is INFEASIBLE only if that least violation exceeds the
-   rows' own rounding (``FEAS_RTOL`` of each row's terms); else it was feasible and its
-   verified optimum is returned;
+3. an infeasibility claim, a void row violated, an answer that cannot be verified, or one
+   whose rows hold only to ``FEAS_RTOL`` (a row below zero beyond rounding, ``ROUND_RTOL``)
+   goes to the least-violation phase: the least-violating point is computed exactly, whatever
+   the backend (bounded least squares of the whitened violations by BVLS,
+   :func:`least_violation_lsq`; the backend's own phase 1 only if that fails), the QP is
+   re-solved with each row relaxed by exactly its violation, and the result is verified like
+   any answer. The QP is INFEASIBLE only if the violations give a Farkas certificate in the
+   rows' own units whose margin exceeds their rounding and ``FEAS_RTOL`` of its terms
+   (:meth:`QPSolver._farkas_margin`); else it was feasible and its verified optimum is
+   returned;
 4. a backend failure is answered by the reference solver (Clarabel at tight tolerances with an
    exact polish) on the same canonical data, verified the same way, with a one-time
    :class:`~cbfkit.errors.CBFKitWarning`;
@@ -142,17 +145,17 @@ class QPSolver:
         cn.uncap()
         M = self.kkt.M  # filled by certify, or now
         M[:, : self.m] = A
-        v1 = self._exact_lv(c)
-        if v1 is None:  # the exact phase did not converge: the phase-1 solver's point
-            log.append("exact least-violation phase: no answer")
-            v1 = self._phase1_point(log)
-            if v1 is None:
-                return None
-            if not self.layout.na:
-                v1 = self._polish_lv(A, c, v1)
-        viol = np.maximum(-(M @ v1 + c), 0.0)
-        if cn.void.any():  # void rows: their violation is fixed, whatever the input
-            viol[cn.void] = np.maximum(-c[cn.void], 0.0)
+        v1, exact = self._lv_point_of_phase1(A, c, log)
+        if v1 is None:
+            return None
+        viol = self._violations(c, v1)
+        margin = self._farkas_margin(c, v1, viol)
+        if margin == 0.0 and not exact and np.any(viol > 0.0):
+            # the certificate may need the exact point with the smallest terms
+            ve = self._exact_lv(c)
+            if ve is not None:
+                v1, viol = ve, self._violations(c, ve)
+                margin = self._farkas_margin(c, v1, viol)
         c2 = c + viol
         cn.relax(viol)
         z, _y, outcome, raw, it2, _ = self.backend.attempt(cn.q, cn.G, cn.h, cn.lb, cn.ub)
@@ -166,7 +169,6 @@ class QPSolver:
         if cert is None:  # the exact active-set iteration on the relaxed rows, from kb
             cert = self.kkt.certify(k, A, c2, self._start())
         M[:, : self.m] = A
-        margin = self._farkas_margin(c, v1, viol)
         if margin <= LV_RTOL:
             # no certificate of infeasibility beyond the phase-1 accuracy: is there a verified
             # optimum (from the least-violating point the QP prefers, or from kb)?
@@ -237,6 +239,48 @@ class QPSolver:
         lower = np.flatnonzero(v <= K.lo).tolist()
         upper = np.flatnonzero(v >= K.hi).tolist()
         return Certified(v, K._encode(rows, lower, upper), 0)
+
+    def _lv_point_of_phase1(
+        self, A: np.ndarray, c: np.ndarray, log: list[str]
+    ) -> tuple[np.ndarray | None, bool]:
+        """An exact least-violating point, and whether it came from :meth:`_exact_lv`.
+
+        The persistent phase-1 backend (warm, cheap) is asked first; its point is kept when it
+        satisfies the least-squares optimality conditions to rounding (:func:`lsq_optimal`: an
+        active-set phase 1, or a polished interior-point one). Otherwise the exact bounded least
+        squares decides, independent of the backend; the reference's two phases are the last
+        resort.
+        """
+        cn = self.canon
+        v1 = self._phase1_point(log)
+        if v1 is not None:
+            if not self.layout.na:
+                v1 = self._polish_lv(A, c, v1)
+            z1 = np.minimum(np.maximum(self._canonical(v1), cn.lb), cn.ub)
+            if lsq_optimal(cn.G, cn.h, cn.lb, cn.ub, z1):
+                return v1, False
+        ve = self._exact_lv(c)
+        if ve is not None:
+            return ve, True
+        log.append("exact least-violation phase: no answer")
+        return (v1 if v1 is not None else self._reference_lv(log)), False
+
+    def _violations(self, c: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Each row's violation at ``v`` [row units]; a void row's is fixed by its offset."""
+        cn = self.canon
+        viol = np.maximum(-(self.kkt.M @ v + c), 0.0)
+        if cn.void.any():
+            viol[cn.void] = np.maximum(-c[cn.void], 0.0)
+        return viol
+
+    def _canonical(self, v: np.ndarray) -> np.ndarray:
+        """The canonical ``z`` of ``v = (u, a)`` in the rows' units (the inverse of
+        :meth:`~cbfkit.qp.canonical.Canonical.original`)."""
+        cn, m = self.canon, self.m
+        z = np.empty(cn.nz)
+        z[:m] = (v[:m] - cn.kb) * (cn.D if cn.whiten else 1.0) / cn.s
+        z[m:] = v[m:] / (cn.s * cn.cs)
+        return z
 
     def _exact_lv(self, c: np.ndarray) -> np.ndarray | None:
         """An exact least-violating point (rows' units), independent of the backend: the
@@ -315,7 +359,7 @@ class QPSolver:
             self._lb1 = np.zeros(nz + nr)
             self._ub1 = np.full(nz + nr, np.inf)
         if self._phase1 is False:
-            return self._reference_lv(log)
+            return None
         G1 = self._G1
         G1[:, :nz] = cn.G
         self._lb1[:nz] = cn.lb
@@ -328,7 +372,7 @@ class QPSolver:
             outcome, raw, z1 = base.FAILED, str(exc), None
         if outcome != base.SOLVED:
             log.append(f"phase 1: {raw!r}")
-            return self._reference_lv(log)
+            return None
         zz = np.minimum(np.maximum(z1[:nz], cn.lb), cn.ub)  # type: ignore[index]
         return cn.original(zz)
 
@@ -431,6 +475,25 @@ class QPSolver:
 
 
 # --- the exact least violation --------------------------------------------------------------
+
+
+def lsq_optimal(
+    G: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray, z: np.ndarray
+) -> bool:
+    """Whether ``z`` (within the bounds) minimises ``0.5 sum_i max(0, G_i z - h_i)^2`` over
+    ``lb <= z <= ub`` to rounding: the gradient ``G^T e`` (``e`` the violations) vanishes on
+    the free entries and points into the box at the bounds, each entry judged against its
+    own terms ``|G|^T e``."""
+    e = np.maximum(G @ z - h, 0.0)
+    g = G.T @ e
+    tol = 1e-9 * (np.abs(G).T @ e)
+    at_lo, at_hi = z <= lb, z >= ub
+    free = ~(at_lo | at_hi)
+    return not (
+        np.any(np.abs(g[free]) > tol[free])
+        or np.any(g[at_lo & ~at_hi] < -tol[at_lo & ~at_hi])
+        or np.any(g[at_hi & ~at_lo] > tol[at_hi & ~at_lo])
+    )
 
 
 def least_violation_lsq(

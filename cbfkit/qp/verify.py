@@ -17,8 +17,13 @@ accepts the point only when
 
 These are the KKT conditions of a convex QP, so the point is its optimum. A wrong active set
 (a scaled, stale or inaccurate answer) is repaired by adding the most violated row or dropping
-the most negative multiplier, a few times; if that does not converge, :func:`certify` returns
-None and the caller tries the next solver of its chain. No tolerance here is relative to the
+the most negative multiplier, a few times; from a feasible candidate (e.g. the least-violating
+point, which satisfies the relaxed rows of the least-violation phase) the repair is a primal
+active-set method, whose every step stays feasible. Each equality solve is centred on the
+current iterate and, when the step is much longer than the answer (from the unconstrained
+optimum of a huge nominal), refined centred on the answer (up to three times), so no digit of
+a small answer is lost to a far centre. If the repair does not converge, :func:`certify`
+returns None and the caller tries the next solver of its chain. No tolerance here is relative to the
 size of the correction or of any other row, so a huge nominal input or a row in 1e7 units
 cannot loosen the test of another row.
 """
