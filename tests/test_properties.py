@@ -280,6 +280,8 @@ def test_reference_and_checks_catch_a_wrong_answer(solver):
 
 _N1 = math.hypot(1.7e-3, 0.25e3)  # ||A_i D^-1|| of the ill-weighted opposed rows
 _A4 = [[0.1, -0.15], [-0.1, 0.15], [2.0, -0.5], [0.003, 0.0]]
+_P7 = np.array([[415.5562568110896, 316.8091238355876], [316.8091238355876, 254.14049261938786]])
+_GAP7 = 1.0 - 29999.993000000002 / 3e4  # the gap between s >= 1 and s <= 0.99999977
 
 #: name -> (case, the hand-derived least violation, the least-violating input or None)
 REGRESSIONS = {
@@ -330,6 +332,21 @@ REGRESSIONS = {
         make_case([[1e6], [-1e6], [-2.0]], [3e6, -3000001.0, -0.5], [-3.0]),
         2 * (0.5e-6) ** 2,
         [-3.0000005],
+    ),
+    # found by the long profile: rows on u1 + u2 = s with s >= 1 and s <= 0.99999977, a dense
+    # weight and a 1e12 nominal; the rounding of the violations left A^T y at 1e-9 instead of
+    # 0, so the certificate was refused and the step FAILED
+    "marginal-parallel-rows-dense-weight-1e12-nominal": (
+        make_case(
+            [[-3e4, -3e4], [-3e3, -3e3], [3e4, 3e4], [-3e4, -3e4]],
+            [3e4, 3000.0003, -3e4, 29999.993000000002],
+            [2e12, 1e12],
+            P=_P7,
+            lo=[-5e5, -1e6],
+            hi=[0.5, 1.0],
+        ),
+        _GAP7**2 / (2 * (1 / _P7[0, 0] + 1 / _P7[1, 1])),
+        None,
     ),
 }
 

@@ -40,13 +40,16 @@ from ..qp.result import QPResult
 from ..symbolic.barriers import Barrier
 from ..symbolic.lie import HOCBFRow, hocbf_row
 from ..symbolic.systems import ControlAffineSystem
-from . import checks
+from . import checks, qpstep
 from .batch import solve_batch
 from .clf import CLFInterval, CLFTerms, check_clfs
 from .disturbances import Estimated, check_model
 from .fastpath import clip_function, no_clip
 from .result import FilterResult, Status
 from .rows import CompiledRows, nominal_exprs
+
+_F64 = np.dtype(np.float64)
+_EMPTY = np.zeros(0)  # an absent run-time argument of the compiled step (size 0: immutable)
 
 __all__ = ["FilterResult", "SafetyFilter", "Status"]
 
@@ -171,9 +174,14 @@ class SafetyFilter:
             self.disturbance,
             not self._solver.exact and not self.clfs,
             cse,
+            use_tape=self.solver != "interval",  # the one-input path stays on Python floats
         )
         self._w_runtime = self._rows.w_runtime
         self._float_path = self.solver == "interval"
+        self._use_tape = self._rows.tape is not None
+        self._plain: qpstep.PlainStep | None = None
+        if isinstance(self._solver, qp.QPSolver) and self._use_tape and not self.clfs:
+            self._plain = qpstep.PlainStep(self._rows, self._solver.canon)
         self._fused = (
             self._float_path
             and not self._solver.soft
@@ -261,13 +269,18 @@ class SafetyFilter:
             f"expression at this state). Fix: check the model's domain."
         )
 
-    def _nominal(self, xs: list[float], vals: tuple[float, ...], t: float, u_nominal: Any) -> Any:
-        """k as a list of m finite floats."""
+    def _nominal(
+        self, xs: list[float], vals: tuple[float, ...] | None, t: float, u_nominal: Any
+    ) -> Any:
+        """k as a list of m finite floats (``vals``: the rows' outputs, None to read the
+        buffer)."""
         if u_nominal is not None:
             k = checks.float_array(u_nominal, (self.m,), "u_nominal").tolist()
         elif self._k_symbolic:
             kv = self._rows.k_in_vals
-            return [vals[i] for i in kv] if kv is not None else self._rows.k.tolist()
+            if kv is not None and vals is not None:
+                return [vals[i] for i in kv]
+            return self._rows.k.tolist()
         else:
             k = checks.float_array(
                 self._nominal_fn(t, np.array(xs)), (self.m,), "nominal(t, x)"
@@ -315,19 +328,53 @@ class SafetyFilter:
         )
 
     def _step(
-        self, xs: list[float], t: float, u_nominal: Any, w: Any, margin: np.ndarray | None
+        self,
+        xs: list[float],
+        t: float,
+        u_nominal: Any,
+        w: Any,
+        margin: np.ndarray | None,
+        x: Any = None,
     ) -> tuple[list[float], QPResult | None]:
-        """One step on a validated state: ``(k, result)``; result None means NOMINAL (u = k)."""
+        """One step on a validated state ``xs`` (``x``: the caller's array, if any): ``(k,
+        result)``; result None means NOMINAL (u = k)."""
         rows = self._rows
-        vals = rows.evaluate(xs)
-        k = self._nominal(xs, vals, t, u_nominal)
-        wv = self._runtime_w(xs, t, w)
-        plain = u_nominal is None and margin is None and wv is None
         bounded = self.layout.has_bounds
-        gv = rows.g_in_vals
-        if plain and gv is not None:  # decided on floats, without arrays
-            if min(vals[gv]) >= 0.0 and (not bounded or self._within_bounds(k)):
+        if self._plain is not None:  # rows, decision and canonical fill in one compiled call
+            own_k = u_nominal is None and self._k_symbolic
+            kin = _EMPTY if own_k else np.array(self._nominal(xs, None, t, u_nominal))
+            wv = self._runtime_w(xs, t, w)
+            code = self._plain(
+                x if type(x) is np.ndarray and x.dtype is _F64 else np.array(xs),
+                kin,
+                _EMPTY if wv is None else wv,
+                _EMPTY if margin is None else margin,
+            )
+            if code == qpstep.NOMINAL:
+                return (rows.k.tolist() if own_k else kin.tolist()), None
+            if code != qpstep.OTHER:
+                kv = rows.k.copy() if own_k else kin
+                return kv.tolist(), self._qp(xs, kv, rows.A, self._plain.c, filled=True)
+            # OTHER: the general step below finds the reason (and raises it)
+        if self._use_tape:  # the rows by the compiled tape, straight into the buffer
+            xa = x if type(x) is np.ndarray and x.dtype is _F64 else np.array(xs)
+            low = rows.run(xa, xs)
+            k = self._nominal(xs, None, t, u_nominal)
+            wv = self._runtime_w(xs, t, w)
+            plain = u_nominal is None and margin is None and wv is None
+            decided = plain and rows.tape_checks
+            if decided and low >= 0.0 and (not bounded or self._within_bounds(k)):
                 return k, None
+        else:
+            vals = rows.evaluate(xs)
+            k = self._nominal(xs, vals, t, u_nominal)
+            wv = self._runtime_w(xs, t, w)
+            plain = u_nominal is None and margin is None and wv is None
+            gv = rows.g_in_vals
+            decided = plain and gv is not None
+            if decided:  # decided on floats, without arrays
+                if min(vals[gv]) >= 0.0 and (not bounded or self._within_bounds(k)):  # type: ignore[index]
+                    return k, None
         A = rows.A
         c = rows.c  # the buffer's view: replaced, never written, below
         if wv is not None:
@@ -348,25 +395,42 @@ class SafetyFilter:
                 return k, None
             res = self._solver.result(u, slack, feasible, active)
         else:
-            if not (plain and gv is not None):
+            if not decided:
                 g = A @ kv + c
                 if min(g.tolist()) >= 0.0 and (not bounded or self._within_bounds(k)):
                     return k, None
-            try:
-                res = self._solver.solve(kv, A, c)
-            except SolverError as exc:
-                if self.on_infeasible != "status":
-                    raise
-                lo, hi = self.u_min, self.u_max
-                res = QPResult(
-                    np.minimum(np.maximum(kv, lo), hi),
-                    Status.FAILED,
-                    np.zeros(self.layout.na),
-                    (),
-                    0,
-                    0.0,
-                    str(exc),
-                )
+            return k, self._qp(xs, kv, A, c, filled=False)
+        self._check_status(xs, kv, A, c, res)
+        return k, res
+
+    def _qp(
+        self, xs: list[float], kv: np.ndarray, A: np.ndarray, c: np.ndarray, filled: bool
+    ) -> QPResult:
+        """The QP backend's verified answer (``filled``: the canonical form holds the step)."""
+        solver = cast(qp.QPSolver, self._solver)
+        try:
+            res = solver.solve_filled(kv, A, c) if filled else solver.solve(kv, A, c)
+        except SolverError as exc:
+            if self.on_infeasible != "status":
+                raise
+            lo, hi = self.u_min, self.u_max
+            res = QPResult(
+                np.minimum(np.maximum(kv, lo), hi),
+                Status.FAILED,
+                np.zeros(self.layout.na),
+                (),
+                0,
+                0.0,
+                str(exc),
+            )
+        if res.status.value > 2:
+            self._check_status(xs, kv, A, c, res)
+        return res
+
+    def _check_status(
+        self, xs: list[float], kv: np.ndarray, A: np.ndarray, c: np.ndarray, res: QPResult
+    ) -> None:
+        """Raise for INFEASIBLE / FAILED unless ``on_infeasible="status"``."""
         if res.status is Status.INFEASIBLE and self.on_infeasible == "raise":
             self._raise_infeasible(xs, kv, A[: self.nb], c[: self.nb], res)
         if res.status is Status.FAILED and self.on_infeasible == "raise":
@@ -374,7 +438,6 @@ class SafetyFilter:
                 f"no verified answer at x = {xs}: {res.reason}. Fix: try another solver "
                 "(cbfkit.solvers()), or pass on_infeasible='status' to get a FAILED result."
             )
-        return k, res
 
     def _raise_infeasible(
         self, xs: list[float], k: np.ndarray, A: np.ndarray, c: np.ndarray, res: QPResult
@@ -442,9 +505,10 @@ class SafetyFilter:
         """
         t0 = time.perf_counter()
         xs = self._state(x)
-        t = checks.time(t)
+        if t != 0.0 or type(t) is not float:
+            t = checks.time(t)
         mg = None if margin is None else checks.margin(margin, (self.nb,))
-        k, res = self._step(xs, t, u_nominal, w, mg)
+        k, res = self._step(xs, t, u_nominal, w, mg, x)
         psi = self._rows.psi.copy()
         if res is None:
             kv = np.array(k, dtype=float)
@@ -463,8 +527,8 @@ class SafetyFilter:
             res.u,
             np.array(k, dtype=float),
             res.status,
-            tuple(names[i] for i in res.active),
-            self._slack(res),
+            tuple([names[i] for i in res.active]),
+            self._slack(res) if self.layout.slack_cols.size else self._no_slack,
             psi,
             time.perf_counter() - t0,
             res.iterations,
@@ -487,7 +551,14 @@ class SafetyFilter:
         # The fused one-input path (cbfkit.filter.fastpath): one generated call. A wrong shape
         # fails its unpacking or arithmetic; any doubt returns None and solve() decides. (The
         # keyword-only defaults are fast local names, not options.)
-        if u_nominal is None and w is None and margin is None and type(x) is _ndarray and t == 0.0:
+        if (
+            self._fused
+            and u_nominal is None
+            and w is None
+            and margin is None
+            and type(x) is _ndarray
+            and t == 0.0
+        ):
             try:
                 u = self._clip_fn(x.tolist(), self._clip_consts)  # type: ignore[attr-defined]
             except (ZeroDivisionError, OverflowError, ValueError, TypeError):

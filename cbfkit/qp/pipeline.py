@@ -43,7 +43,15 @@ from .backends import base
 from .canonical import Canonical
 from .problem import Layout
 from .result import QPResult, Status
-from .verify import FEAS_RTOL, KKT, ROUND_RTOL, Certified, row_scale, rows_hold
+from .verify import (
+    FEAS_RTOL,
+    KKT,
+    ROUND_RTOL,
+    Certified,
+    farkas_margin,
+    row_scale,
+    rows_hold,
+)
 
 __all__ = ["QPSolver"]
 
@@ -88,7 +96,7 @@ class QPSolver:
         self._options = opts
         self.backend = make(name, self.canon.H, layout.nr, opts)
         cn = self.canon
-        self.backend.bind(cn.h, cn.lb, cn.ub, cn.upper, cn.lower)
+        self.backend.bind(cn.q, cn.G, cn.h, cn.lb, cn.ub, cn.upper, cn.lower)
         self.kkt = KKT(
             layout.P, layout.lb, layout.ub, layout.E, layout.weight, layout.cost, layout.lower
         )
@@ -107,8 +115,13 @@ class QPSolver:
             SolverError: the backend raised (chained); the caller decides whether that becomes
                 a FAILED result.
         """
+        self.canon.fill(k, A, c)
+        return self.solve_filled(k, A, c)
+
+    def solve_filled(self, k: np.ndarray, A: np.ndarray, c: np.ndarray) -> QPResult:
+        """:meth:`solve` once the canonical form holds this step (a caller that filled it in
+        its own compiled step, :mod:`cbfkit.filter.qpstep`)."""
         cn = self.canon
-        cn.fill(k, A, c)
         t0 = time.perf_counter()
         log: list[str] = []
         iters = 0
@@ -117,7 +130,7 @@ class QPSolver:
             if self.time_limit is not None and self._over(t0):
                 return self._failed(k, None, t0, iters, self._budget_reason(t0))
             if outcome == base.SOLVED:
-                cert = self.kkt.certify(k, A, c, cn.original(z))  # type: ignore[arg-type]
+                cert = self.kkt.certify_z(k, A, c, z, cn)  # type: ignore[arg-type]
                 if cert is not None and rows_hold(A, self._E, c, cert.v, ROUND_RTOL):
                     return self._result(cert, Status.FILTERED, iters, t0)
                 log.append(f"{self.name}: {raw!r}, not verified in the rows' units")
@@ -191,45 +204,37 @@ class QPSolver:
         return None
 
     def _farkas_margin(self, c: np.ndarray, v1: np.ndarray, viol: np.ndarray) -> float:
-        """How surely the rows and bounds admit no point, from the least-violating ``v1``.
+        """How surely the rows and bounds admit no point (:func:`farkas_margin`), from the
+        violations at the least-violating ``v1``; 0 when they give no certificate.
 
-        The violations at an exact least-violating point give a Farkas certificate: with
-        ``y_i = viol_i / n_i^2 >= 0`` (``n_i`` the canonical row norms), the least-squares
-        optimality makes ``M^T y + w_lo - w_hi = 0`` with bound multipliers ``w >= 0`` (read
-        off ``-M^T y``; an entry on a side without a bound must vanish to rounding), and then
-        every point within the bounds has ``y^T (M v + c) <= c^T y - lo^T w_lo + hi^T w_hi``.
-        That value negative proves infeasibility. ``y`` is known to the rounding of the rows
-        at ``v1`` (``8 (nv + 1) eps`` of each row's terms): the stationarity and the value are
-        judged with that allowance, and the value must be negative beyond it and beyond
-        ``FEAS_RTOL`` of its terms. The margin is ``-value`` over the size of its terms
-        (``|c|^T y + |lo|^T w_lo + |hi|^T w_hi``): a property of the QP in the rows' own units,
-        not of any point, so a huge nominal's pull cannot hide a contradiction. 0 when there
-        is no certificate.
+        At an exact least-violating point, ``y_i = viol_i / n_i^2`` (``n_i`` the canonical row
+        norms) are Farkas multipliers: the least-squares optimality balances ``M^T y`` by the
+        bounds alone. Computed violations carry the rows' rounding, so ``M^T y`` may miss zero
+        on a column without the bound to balance it; ``y`` is then projected (in the rows'
+        normalised units, on its support) onto the combinations that leave those columns
+        exactly at zero, and that non-negative ``y`` is the candidate. Any ``y >= 0`` that
+        passes is a proof: the margin is a property of the QP in the rows' own units, not of
+        ``v1``, so a huge nominal's pull cannot hide a contradiction.
         """
         K, cn = self.kkt, self.canon
-        M = K.M
-        n2 = cn.n * cn.n
-        y = viol / n2
-        if not np.any(y > 0.0):
+        M, n = K.M, cn.n
+        y = viol / (n * n)
+        S = np.flatnonzero(y > 0.0)
+        if not S.size:
             return 0.0
-        dy = 8.0 * (K.nv + 1) * np.finfo(float).eps * row_scale(M, c, v1) / n2
-        t = -(M.T @ y)  # = w_lo - w_hi
-        dt = np.abs(M).T @ dy
-        w_lo = np.where(t > 0.0, t, 0.0)
-        w_hi = np.where(t < 0.0, -t, 0.0)
-        loose = (~np.isfinite(K.lo) & (w_lo > 0.0)) | (~np.isfinite(K.hi) & (w_hi > 0.0))
-        if np.any(np.abs(t[loose]) > dt[loose]):
-            return 0.0
-        w_lo[loose], w_hi[loose] = 0.0, 0.0
-        lo = np.where(np.isfinite(K.lo), np.abs(K.lo), 0.0)
-        hi = np.where(np.isfinite(K.hi), np.abs(K.hi), 0.0)
-        value = float(c @ y - np.where(np.isfinite(K.lo), K.lo, 0.0) @ w_lo)
-        value += float(np.where(np.isfinite(K.hi), K.hi, 0.0) @ w_hi)
-        terms = float(np.abs(c) @ y + lo @ w_lo + hi @ w_hi)
-        slack = float(np.abs(c) @ dy + (lo + hi) @ dt)
-        if not -value > slack + FEAS_RTOL * terms:
-            return 0.0
-        return -value / terms
+        a = M[S].T @ y[S]
+        # columns whose combination must vanish: no bound on the side a points to
+        Z = np.flatnonzero(((a > 0.0) & ~np.isfinite(K.hi)) | ((a < 0.0) & ~np.isfinite(K.lo)))
+        if Z.size:
+            N = (M[S][:, Z] / n[S, None]).T  # (|Z|, |S|): combinations of the normalised rows
+            w = y[S] * n[S]
+            x, *_ = np.linalg.lstsq(N, N @ w, rcond=None)  # the part of w that moves columns Z
+            w = w - x
+            if np.any(w < -1e-9 * np.abs(y[S] * n[S]).max()):
+                return 0.0
+            y = np.zeros_like(y)
+            y[S] = np.maximum(w, 0.0) / n[S]
+        return farkas_margin(M, c, K.lo, K.hi, y)
 
     def _lv_point(self, c: np.ndarray, v: np.ndarray) -> Certified:
         """``v`` as an INFEASIBLE answer: its violated and binding rows, its bounds."""

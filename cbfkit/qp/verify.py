@@ -31,11 +31,15 @@ cannot loosen the test of another row.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 
 from . import kernels
+
+if TYPE_CHECKING:
+    from .canonical import Canonical
 
 __all__ = [
     "ACTIVE_RTOL",
@@ -44,6 +48,8 @@ __all__ = [
     "KKT",
     "ROUND_RTOL",
     "Certified",
+    "farkas_margin",
+    "infeasibility_certified",
     "row_scale",
     "rows_hold",
 ]
@@ -329,6 +335,33 @@ class KKT:
             return Certified(v, self._encode(act, Bl, Bu), it)
         return self._candidate(v_in, c)
 
+    def certify_z(
+        self, k: np.ndarray, A: np.ndarray, c: np.ndarray, z: np.ndarray, cn: Canonical
+    ) -> Certified | None:
+        """:meth:`certify` of a backend's canonical answer ``z`` (of ``cn``'s step), the
+        conversion to the rows' units and the common step in one compiled call."""
+        v = np.empty(self.nv)
+        count = kernels.certify_canonical(
+            z,
+            cn.kb,
+            cn.cs,
+            cn.Dinv,
+            cn.scalars,
+            cn.whiten,
+            k,
+            A,
+            c,
+            self._kc,
+            self._dims,
+            v,
+            self._act,
+        )
+        if count >= 0:
+            return Certified(v, tuple(self._act[:count].tolist()), 0)
+        if count == kernels.NONFINITE:
+            return None
+        return self.certify(k, A, c, cn.original(z))
+
     def _dual_tol(self, v: np.ndarray) -> float:
         """The multipliers' tolerance: DUAL_RTOL of the whitened gradient terms' size."""
         S = self.S
@@ -473,6 +506,44 @@ class KKT:
         if W:
             g -= M[Wa].T @ lam
         return v, lam, g, bool(nf)
+
+
+def farkas_margin(
+    M: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray, y: np.ndarray
+) -> float:
+    """How surely ``y >= 0`` proves that no ``v`` in ``[lo, hi]`` satisfies ``M v + c >= 0``.
+
+    Farkas: if ``max over the box of y^T (M v + c) < 0``, some row is violated at every point
+    of the box. The maximum is ``y^T c + sum_j max(a_j lo_j, a_j hi_j)`` with ``a = M^T y``; an
+    entry of ``a`` within rounding of zero (``1e-12`` of ``|M|^T y``) counts as zero, and the
+    maximum must be below ``-FEAS_RTOL`` of the terms' size (``|c|^T y + sum_j |max(a_j lo_j,
+    a_j hi_j)|``, the rows' own rounding), so a step that is infeasible only to rounding is not
+    certified.
+
+    Returns:
+        ``-max`` over the terms' size (> FEAS_RTOL) when certified, else 0.
+    """
+    if not (np.all(y >= 0.0) and np.any(y > 0.0)):
+        return 0.0
+    a = M.T @ y
+    a = np.where(np.abs(a) <= 1e-12 * (np.abs(M).T @ y), 0.0, a)
+    with np.errstate(invalid="ignore"):
+        top = np.where(a > 0.0, a * hi, np.where(a < 0.0, a * lo, 0.0))
+    if not np.all(np.isfinite(top)):
+        return 0.0  # the box is unbounded along the combination: no certificate
+    total = float(y @ c + top.sum())
+    size = float(y @ np.abs(c) + np.abs(top).sum())
+    if not total < -FEAS_RTOL * size:
+        return 0.0
+    return -total / size
+
+
+def infeasibility_certified(
+    M: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray, y: np.ndarray
+) -> bool:
+    """Whether ``y >= 0`` proves that no ``v`` in ``[lo, hi]`` satisfies ``M v + c >= 0``
+    (:func:`farkas_margin` with ``a`` zero within ``1e-12`` of ``|M|^T y``)."""
+    return farkas_margin(M, c, lo, hi, y) > 0.0
 
 
 def _independent(A: np.ndarray) -> np.ndarray:
