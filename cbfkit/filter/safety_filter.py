@@ -40,7 +40,7 @@ from ..qp.result import QPResult
 from ..symbolic.barriers import Barrier
 from ..symbolic.lie import HOCBFRow, hocbf_row
 from ..symbolic.systems import ControlAffineSystem
-from . import checks, qpstep
+from . import checks
 from .batch import solve_batch
 from .clf import CLFInterval, CLFTerms, check_clfs
 from .disturbances import Estimated, check_model
@@ -179,9 +179,14 @@ class SafetyFilter:
         self._w_runtime = self._rows.w_runtime
         self._float_path = self.solver == "interval"
         self._use_tape = self._rows.tape is not None
-        self._plain: qpstep.PlainStep | None = None
+        self._m_shape = (self.m,)
+        self._plain: Any = None  # a cbfkit.filter.qpstep.PlainStep
         if isinstance(self._solver, qp.QPSolver) and self._use_tape and not self.clfs:
+            from ..qp.kernels import all_finite
+            from . import qpstep
+
             self._plain = qpstep.PlainStep(self._rows, self._solver.canon)
+            self._all_finite = all_finite
         self._fused = (
             self._float_path
             and not self._solver.soft
@@ -342,7 +347,17 @@ class SafetyFilter:
         bounded = self.layout.has_bounds
         if self._plain is not None:  # rows, decision and canonical fill in one compiled call
             own_k = u_nominal is None and self._k_symbolic
-            kin = _EMPTY if own_k else np.array(self._nominal(xs, None, t, u_nominal))
+            if own_k:
+                kin = _EMPTY
+            elif (  # an override of the right kind needs no conversion, only a finite check
+                type(u_nominal) is np.ndarray
+                and u_nominal.dtype is _F64
+                and u_nominal.shape == self._m_shape
+                and self._all_finite(u_nominal)
+            ):
+                kin = u_nominal
+            else:
+                kin = np.array(self._nominal(xs, None, t, u_nominal))
             wv = self._runtime_w(xs, t, w)
             code = self._plain(
                 x if type(x) is np.ndarray and x.dtype is _F64 else np.array(xs),
@@ -350,9 +365,9 @@ class SafetyFilter:
                 _EMPTY if wv is None else wv,
                 _EMPTY if margin is None else margin,
             )
-            if code == qpstep.NOMINAL:
+            if code == self._plain.NOMINAL:
                 return (rows.k.tolist() if own_k else kin.tolist()), None
-            if code != qpstep.OTHER:
+            if code != self._plain.OTHER:
                 kv = rows.k.copy() if own_k else kin
                 return kv.tolist(), self._qp(xs, kv, rows.A, self._plain.c, filled=True)
             # OTHER: the general step below finds the reason (and raises it)
