@@ -23,17 +23,16 @@ active-set method, whose every step stays feasible. Each equality solve is centr
 current iterate and, when the step is much longer than the answer (from the unconstrained
 optimum of a huge nominal), refined centred on the answer (up to three times), so no digit of
 a small answer is lost to a far centre. If the repair does not converge, :func:`certify`
-returns None and the caller tries the next solver of its chain. No tolerance here is relative to the
-size of the correction or of any other row, so a huge nominal input or a row in 1e7 units
-cannot loosen the test of another row.
+returns None and the caller tries the next solver of its chain. No tolerance here is relative
+to the size of the correction or of any other row, so a huge nominal input or a row in 1e7
+units cannot loosen the test of another row.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-import numba
 import numpy as np
 
 if TYPE_CHECKING:
@@ -69,10 +68,7 @@ def row_scale(M: np.ndarray, c: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.abs(c) + np.abs(M) @ np.abs(v)
 
 
-@numba.njit(cache=True, nogil=True)
-def rows_hold(A: np.ndarray, E: np.ndarray, c: np.ndarray, v: np.ndarray, rtol: float) -> bool:
-    """Whether every row ``A_i u + E_i a + c_i`` (``v = (u, a)``) is ``>= -rtol`` times its
-    own terms ``|c_i| + sum_j |M_ij v_j|``."""
+def _rows_hold(A: np.ndarray, E: np.ndarray, c: np.ndarray, v: np.ndarray, rtol: float) -> bool:
     nr, m = A.shape
     na = E.shape[1]
     for i in range(nr):
@@ -89,6 +85,21 @@ def rows_hold(A: np.ndarray, E: np.ndarray, c: np.ndarray, v: np.ndarray, rtol: 
         if r < -rtol * sc:
             return False
     return True
+
+
+_compiled: dict[str, Any] = {}
+
+
+def rows_hold(A: np.ndarray, E: np.ndarray, c: np.ndarray, v: np.ndarray, rtol: float) -> bool:
+    """Whether every row ``A_i u + E_i a + c_i`` (``v = (u, a)``) is ``>= -rtol`` times its
+    own terms ``|c_i| + sum_j |M_ij v_j|`` (compiled on first use: numba is imported with the
+    first QP filter, not with cbfkit)."""
+    f = _compiled.get("rows_hold")
+    if f is None:
+        import numba
+
+        f = _compiled["rows_hold"] = numba.njit(cache=True, nogil=True)(_rows_hold)
+    return bool(f(A, E, c, v, rtol))
 
 
 @dataclass(slots=True, eq=False)
