@@ -374,3 +374,59 @@ def test_regression_cases_on_every_solver(name):
         elif u_lv is not None and not np.allclose(res.u, u_lv, rtol=1e-9, atol=1e-12):
             found.append(f"{solver}: u = {res.u.tolist()}, the least-violating input {u_lv}")
     assert not found, "\n".join(found)
+
+
+#: name -> a feasible case the long profile found wrong, with its exact answer (u*, slack*)
+FEASIBLE_REGRESSIONS = {
+    # row -3u - 3 + s >= 0, u in [-0.5, 0.5] pulled to -0.5 by k = -3e10: s* = 1.5. Clarabel's
+    # s = 164.6 passed the degenerate-point check, whose tolerance followed the 6e16 pull on u
+    "slack-cost-under-3e10-nominal": (
+        make_case([[-3.0]], [-3.0], [-3e10], P=[[1e6]], lo=[-0.5], hi=[0.5], rho=[3.0]),
+        [-0.5],
+        [1.5],
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(FEASIBLE_REGRESSIONS))
+def test_feasible_regression_cases_on_every_solver(name):
+    """Each minimal case: the exact reference matches the hand answer, every solver's too."""
+    case, u_star, s_star = FEASIBLE_REGRESSIONS[name]
+    ref = reference(case)
+    assert ref.feasible
+    np.testing.assert_allclose(ref.u, u_star, rtol=1e-12)
+    np.testing.assert_allclose(ref.sigma, s_star, rtol=1e-12)
+    found: list[str] = []
+    for solver in SOLVERS:
+        if case.applies(solver):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
+                res = case.build(solver).solve(case.state())
+            found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+    assert not found, "\n".join(found)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known defect (open, cbfkit/qp/exact.py): the closed form's projection u = k + t a "
+    "from k = -3e10 keeps u* = 1.7647 only to 4e-6, so the row 0.17 u - 0.3 >= 0 is left at "
+    "-6.9e-7 (1.1e-6 of its terms) and returned FILTERED",
+)
+def test_closed_form_keeps_the_row_under_a_3e10_nominal():
+    case = make_case([[0.17]], [-0.30000000000000004], [-3e10])
+    res = solve_case(case, "closed_form")
+    assert problems(case, res, reference(case)) == []
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known defect (open, cbfkit/qp/exact.py interval_least_violating): the tolerance "
+    "that collects the minimisers of the violation is absolute (1e-12 (1 + best)), so with the "
+    "rows -3u - 1 >= 0 and 3u + 0.999997 >= 0 (a 3.3e-7 contradiction) the endpoint u = -1/3 "
+    "(violation 1e-11) passes as least-violating (5e-12) and is returned as nearest k",
+)
+@pytest.mark.parametrize("solver", ["interval", "auto"])
+def test_interval_least_violating_under_a_tiny_contradiction(solver):
+    case = make_case([[-3.0], [3.0]], [-1.0, 0.999997], [-3.0], P=[[10.0]])
+    res = solve_case(case, solver)
+    assert problems(case, res, reference(case)) == []

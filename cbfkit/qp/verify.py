@@ -412,25 +412,35 @@ class KKT:
     ) -> bool:
         """Whether ``grad = Q v + f`` is a non-negative combination of the gradients of the
         constraints active at ``v`` (rows within rounding of equality, variables at a bound),
-        to ``tol``: the KKT condition at a degenerate point."""
+        to ``tol``: the KKT condition at a degenerate point.
+
+        The residual must also be small in each variable's own terms (``1e-9`` of
+        ``|Q_j| |v| + |f_j|`` plus its part of the combination): ``tol`` follows the largest
+        gradient entry, which a huge nominal's pull on an input makes large enough to hide an
+        l1 slack's whole cost (a slack far above its row then passed as optimal).
+        """
         from scipy.optimize import nnls
 
-        M = self.M
+        M, S = self.M, self.S
         act = np.flatnonzero(r <= 1e-9 * np.maximum(sc, 1e-300))
         cols = [M[i] for i in act]
         eye = np.eye(self.nv)
         cols += [eye[j] for j in np.flatnonzero(v <= self.lo)]
         cols += [-eye[j] for j in np.flatnonzero(v >= self.hi)]
+        gs = grad * S
+        own = S * (np.abs(self.Q) @ np.abs(v) + np.abs(self.f))
         if not cols:
-            return bool(np.abs(grad).max(initial=0.0) <= tol)
-        J = np.array(cols).T * self.S[:, None]  # (nv, na), whitened: grad = J lam, lam >= 0
+            return bool(np.abs(gs).max(initial=0.0) <= tol and np.all(np.abs(gs) <= 1e-9 * own))
+        J = np.array(cols).T * S[:, None]  # (nv, na), whitened: grad = J lam, lam >= 0
         nJ = np.linalg.norm(J, axis=0)
         nJ[nJ == 0.0] = 1.0
+        Jn = J / nJ
         try:
-            _lam, res = nnls(J / nJ, grad * self.S)
+            lam, res = nnls(Jn, gs)
         except (RuntimeError, ValueError):
             return False
-        return bool(res <= tol)
+        rho = Jn @ lam - gs
+        return bool(res <= tol and np.all(np.abs(rho) <= 1e-9 * (own + np.abs(Jn) @ lam)))
 
     def _solve_eq(
         self, c: np.ndarray, W: list[int], Bl: list[int], Bu: list[int], at: np.ndarray
