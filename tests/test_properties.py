@@ -22,7 +22,7 @@ a quiet machine. For a long search, with shrinking to a minimal failing case::
     CBFKIT_HYPOTHESIS_PROFILE=long pytest tests/test_properties.py
 
 (``long``: 3000 examples per test, random seeds; ``CBFKIT_HYPOTHESIS_EXAMPLES=N`` overrides the
-count of either profile).
+count of either profile; ``CBFKIT_PROPERTY_SOLVERS=daqp,osqp`` restricts the solvers).
 """
 
 from __future__ import annotations
@@ -66,7 +66,15 @@ def _settings(index: int) -> settings:
     )
 
 
-SOLVERS = tuple(cbfkit.solvers())
+#: The solvers under test: every installed one, or those named in CBFKIT_PROPERTY_SOLVERS
+#: (comma-separated, e.g. to search one backend for longer).
+_ONLY = [s for s in os.environ.get("CBFKIT_PROPERTY_SOLVERS", "").split(",") if s]
+SOLVERS = tuple(s for s in cbfkit.solvers() if not _ONLY or s in _ONLY)
+if _ONLY and not SOLVERS:
+    raise ValueError(
+        f"CBFKIT_PROPERTY_SOLVERS={','.join(_ONLY)!r} names no installed solver; choose from "
+        f"{list(cbfkit.solvers())}"
+    )
 
 
 @pytest.fixture(autouse=True)
