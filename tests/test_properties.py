@@ -356,6 +356,23 @@ REGRESSIONS = {
         _GAP7**2 / (2 * (1 / _P7[0, 0] + 1 / _P7[1, 1])),
         None,
     ),
+    # long profile, batch: u <= -1 and u >= -0.999999 with the bound -5e5 on the other side;
+    # A^T y at rounding size (1.5e-16) times the far bound (5e5) swamped the 1e-6 contradiction
+    "marginal-contradiction-far-bound": (
+        make_case([[-3.0], [3.0]], [-3.0, 2.999997], [-3.0], lo=[-5e5], hi=[0.5]),
+        2 * (0.5e-6) ** 2,
+        [-0.9999995],
+    ),
+    # long profile, flaky: two void rows (0 >= 1) beside rows u >= 1.5 met at 1.5 - 7e-16; the
+    # rounding-sized violations of the met rows spoiled the void rows' certificate (FAILED on
+    # a filter's first solve only)
+    "void-rows-beside-met-rows": (
+        make_case(
+            [[2e6], [0.0], [2e7], [0.0]], [-3e6, -1.0, -3e7, -1.0], [-0.25], P=[[1e-6]], lo=[-1.0]
+        ),
+        2.0,
+        [1.5],
+    ),
 }
 
 

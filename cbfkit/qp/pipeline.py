@@ -218,23 +218,33 @@ class QPSolver:
         """
         K, cn = self.kkt, self.canon
         M, n = K.M, cn.n
-        y = viol / (n * n)
+        # a violation within the rounding of its row's terms carries no information
+        noise = 8.0 * (K.nv + 1) * np.finfo(float).eps * row_scale(M, c, v1)
+        y = np.where(viol > noise, viol, 0.0) / (n * n)
         S = np.flatnonzero(y > 0.0)
         if not S.size:
             return 0.0
+        plain = farkas_margin(M, c, K.lo, K.hi, y)
         a = M[S].T @ y[S]
-        # columns whose combination must vanish: no bound on the side a points to
-        Z = np.flatnonzero(((a > 0.0) & ~np.isfinite(K.hi)) | ((a < 0.0) & ~np.isfinite(K.lo)))
-        if Z.size:
-            N = (M[S][:, Z] / n[S, None]).T  # (|Z|, |S|): combinations of the normalised rows
-            w = y[S] * n[S]
-            x, *_ = np.linalg.lstsq(N, N @ w, rcond=None)  # the part of w that moves columns Z
-            w = w - x
-            if np.any(w < -1e-9 * np.abs(y[S] * n[S]).max()):
-                return 0.0
-            y = np.zeros_like(y)
-            y[S] = np.maximum(w, 0.0) / n[S]
-        return farkas_margin(M, c, K.lo, K.hi, y)
+        size = np.abs(M[S]).T @ y[S]
+        # columns whose combination must vanish: no bound on the side a points to, or a
+        # combination of rounding size (which a far bound would otherwise multiply)
+        Z = np.flatnonzero(
+            ((a > 0.0) & ~np.isfinite(K.hi))
+            | ((a < 0.0) & ~np.isfinite(K.lo))
+            | ((a != 0.0) & (np.abs(a) <= 1e-6 * size))
+        )
+        if not Z.size:
+            return plain
+        N = (M[S][:, Z] / n[S, None]).T  # (|Z|, |S|): combinations of the normalised rows
+        w = y[S] * n[S]
+        x, *_ = np.linalg.lstsq(N, N @ w, rcond=None)  # the part of w that moves columns Z
+        w = w - x
+        if np.any(w < 0.0):
+            return plain
+        yp = np.zeros_like(y)
+        yp[S] = w / n[S]
+        return max(plain, farkas_margin(M, c, K.lo, K.hi, yp))
 
     def _lv_point(self, c: np.ndarray, v: np.ndarray) -> Certified:
         """``v`` as an INFEASIBLE answer: its violated and binding rows, its bounds."""
