@@ -410,6 +410,14 @@ FEASIBLE_REGRESSIONS = {
         [-0.5],
         [1.5],
     ),
+    # long profile: two copies of 1.7 u >= 0 and a zero row, k = -3000: u* = 0 exactly. Rows
+    # with c = 0 have terms of the size of u itself, so the general iteration's answer from a
+    # far centre (-4.5e-13, or 1e-55 judged against terms of 1e-55) was refused: FAILED
+    "duplicate-rows-through-the-origin": (
+        make_case([[1.7], [1.7], [0.0]], [0.0, 0.0, 0.0], [-3000.0], P=[[100.0]]),
+        [0.0],
+        [0.0, 0.0, 0.0],
+    ),
 }
 
 

@@ -10,14 +10,15 @@ verified answer:
    active set (:mod:`cbfkit.qp.verify`): only then is the status FILTERED or RELAXED;
 3. an infeasibility claim, a void row violated, an answer that cannot be verified, or one
    whose rows hold only to ``FEAS_RTOL`` (a row below zero beyond rounding, ``ROUND_RTOL``)
-   goes to the least-violation phase: the least-violating point is computed exactly, whatever
-   the backend (bounded least squares of the whitened violations by BVLS,
-   :func:`least_violation_lsq`; the backend's own phase 1 only if that fails), the QP is
-   re-solved with each row relaxed by exactly its violation, and the result is verified like
-   any answer. The QP is INFEASIBLE only if the violations give a Farkas certificate in the
-   rows' own units whose margin exceeds their rounding and ``FEAS_RTOL`` of its terms
-   (:meth:`QPSolver._farkas_margin`); else it was feasible and its verified optimum is
-   returned;
+   goes to the least-violation phase: the least-violating point is exact, whatever the
+   backend (a second persistent backend of this kind, with one violation column per row,
+   answers first, and its point is kept only if it meets the least-squares optimality
+   conditions to rounding; else the bounded least squares of the whitened violations is
+   solved by BVLS, :func:`least_violation_lsq`), the QP is re-solved with each row relaxed by
+   exactly its violation, and the result is verified like any answer. The QP is INFEASIBLE
+   only if the violations give a Farkas certificate in the rows' own units whose margin
+   exceeds their rounding and ``FEAS_RTOL`` of its terms (:meth:`QPSolver._farkas_margin`);
+   else it was feasible and its verified optimum is returned;
 4. a backend failure is answered by the reference solver (Clarabel at tight tolerances with an
    exact polish) on the same canonical data, verified the same way, with a one-time
    :class:`~cbfkit.errors.CBFKitWarning`;

@@ -276,18 +276,18 @@ class KKT:
                 v = v_eq
             else:
                 v = v_eq
-                r = M @ v + c
-                sc = row_scale(M, c, v)
-                rel = r / np.maximum(sc, 1e-300)
-                worst = int(np.argmin(rel)) if self.nr else -1
-                over_lo = lo - v
-                over_hi = v - hi
-                bscale = np.maximum(np.abs(v), 1e-300)
-                jl = int(np.argmax(over_lo / bscale))
-                ju = int(np.argmax(over_hi / bscale))
-                vio_row = -rel[worst] if worst >= 0 else 0.0
-                vio_lo = over_lo[jl] / bscale[jl]
-                vio_hi = over_hi[ju] / bscale[ju]
+                vio_row, worst, vio_lo, jl, vio_hi, ju = self._worst(v, c)
+                if vio_row > FEAS_RTOL and worst in W and vio_row >= max(vio_lo, vio_hi):
+                    # a row the solve imposed is left violated: the rounding of a step from a
+                    # far centre (a row through the origin is violated by any negative
+                    # rounding). The same set solved centred on the origin is exact there
+                    sol0 = self._solve_eq(c, W, Bl + pins, Bu, np.zeros(self.nv))
+                    if sol0 is not None:
+                        w0 = self._worst(sol0[0], c)
+                        if max(w0[0], w0[2], w0[4]) <= FEAS_RTOL:
+                            v_eq, lam, g, _eq = sol0
+                            v = v_eq
+                            vio_row, worst, vio_lo, jl, vio_hi, ju = w0
                 if max(vio_row, vio_lo, vio_hi) > FEAS_RTOL:
                     if vio_row >= max(vio_lo, vio_hi):
                         if worst not in W:
@@ -338,9 +338,13 @@ class KKT:
                 same = self._candidate(v_in, c)
                 if same is not None:
                     return same
-            act = [i for i in W if r[i] <= 1e-9 * sc[i]]
+            # a row of the working set is active when its residual is within rounding of its
+            # terms at v or at the candidate the solve started from (a row through the origin
+            # solved to 1e-55 has terms of 1e-55 at v, and is active)
+            sa = sc + np.abs(M) @ np.abs(v_in)
+            act = [i for i in W if r[i] <= 1e-9 * sa[i]]
             if any(
-                lam[j] * float(np.abs(M[i] * self.S).max()) > tol and r[i] > 1e-9 * sc[i]
+                lam[j] * float(np.abs(M[i] * self.S).max()) > tol and r[i] > 1e-9 * sa[i]
                 for j, i in enumerate(W)
             ):
                 return self._candidate(v_in, c)  # complementarity fails: the solve was not exact
@@ -373,6 +377,21 @@ class KKT:
         if count == self._kernels.NONFINITE:
             return None
         return self.certify(k, A, c, cn.original(z))
+
+    def _worst(self, v: np.ndarray, c: np.ndarray) -> tuple[float, int, float, int, float, int]:
+        """The worst relative violations at ``v``: of a row (in its own terms), of a lower and
+        of an upper bound, each with its index."""
+        M, lo, hi = self.M, self.lo, self.hi
+        r = M @ v + c
+        rel = r / np.maximum(row_scale(M, c, v), 1e-300)
+        worst = int(np.argmin(rel)) if self.nr else -1
+        bscale = np.maximum(np.abs(v), 1e-300)
+        over_lo = (lo - v) / bscale
+        over_hi = (v - hi) / bscale
+        jl = int(np.argmax(over_lo))
+        ju = int(np.argmax(over_hi))
+        vio_row = float(-rel[worst]) if worst >= 0 else 0.0
+        return vio_row, worst, float(over_lo[jl]), jl, float(over_hi[ju]), ju
 
     def _dual_tol(self, v: np.ndarray) -> float:
         """The multipliers' tolerance: DUAL_RTOL of the whitened gradient terms' size."""
