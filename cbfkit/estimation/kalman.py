@@ -32,6 +32,7 @@ import scipy.linalg
 
 from ..errors import DimensionError, ParameterError
 from .disturbance_models import GaussMarkov, Oscillator, RandomWalk
+from .floats import Kernel
 from .linear import LinearModel, discretise
 
 __all__ = ["KalmanFilter"]
@@ -126,6 +127,13 @@ class KalmanFilter:
                 )
             self._z[..., : self.n] = x0
         self._u = np.zeros((*lead, self.m))
+        # the float path's copy of z and u (correct_floats / predict_floats): while set, it is
+        # the estimate, and the arrays are refreshed from it before any array method
+        self._zl: Any = None
+        self._ul: Any = None
+        self._pending: Any = None
+        #: the float kernels apply: one copy, steady-state gain
+        self._kernels = self.steady_state and batch is None
         if self.steady_state:
             self._P = self._P_pred
             if P0 is not None:
@@ -221,26 +229,129 @@ class KalmanFilter:
             self._cov_corr = self._T @ self._P_corr @ self._T.T
             self._cov_pred.flags.writeable = False
             self._cov_corr.flags.writeable = False
+            if self.batch is None:
+                self._float_kernels(Ad, Bd[:, :m], K)
 
-    def set_model(self, model: LinearModel) -> None:
-        """Replace the plant model (same sizes), keeping the current estimate; the steady-state
-        gain is recomputed (e.g. after an adapted parameter)."""
+    def _float_kernels(self, Ad: np.ndarray, Bd: np.ndarray, K: np.ndarray) -> None:
+        """The steady-state step on plain floats (:mod:`cbfkit.estimation.floats`): the same
+        operations as :meth:`correct` and :meth:`predict`, row by row, as three functions:
+        ``correct(z, y, u)``, ``predict(z, u)`` and both in one call, ``predict_correct(z, u,
+        y)`` (the predict of one step and the correct of the next, as the loop runs them)."""
+        nz, ny, m = self.nz, self.ny, self.m
+        z = [f"z{i}" for i in range(nz)]
+        u = [f"u{i}" for i in range(m)]
+        unpack = [f"{', '.join(z)}, = z", f"{', '.join(u)}, = u"]
+
+        def predict_lines(kern: Kernel, out: list[str]) -> None:
+            for j in range(nz):
+                e = kern.dot(Ad[j], z)
+                if np.any(Bd[j]):
+                    e = f"{e} + {kern.dot(Bd[j], u)}"
+                if self._has_bd:
+                    e = f"({e}) + {kern.const(self._bd[j])}"
+                kern.lines.append(f"{out[j]} = {e}")
+
+        def correct_lines(kern: Kernel, zs: list[str]) -> None:
+            kern.lines.append(f"{''.join(f'y{i}, ' for i in range(ny))}= y")
+            for i in range(ny):
+                r = f"y{i} - {kern.dot(self._Cz[i], zs)}"
+                if self._has_D:
+                    r = f"({r}) - {kern.dot(self.model.D[i], u)}"
+                if self._has_cy:
+                    r = f"({r}) - {kern.const(self._cy[i])}"
+                kern.lines.append(f"r{i} = {r}")
+            r_names = [f"r{i}" for i in range(ny)]
+            kern.lines += [f"c{j} = {zs[j]} + {kern.dot(K[j], r_names)}" for j in range(nz)]
+            c = [f"c{j}" for j in range(nz)]
+            w = [kern.dot(self._Hw[j], c[self.n :]) for j in range(self.q)]
+            kern.lines.append(f"return ({', '.join(c)},), ({''.join(v + ', ' for v in w)})")
+
+        p = [f"p{j}" for j in range(nz)]
+        kc = Kernel("kalman_correct", ["z", "y", "u"])
+        kc.lines += unpack
+        correct_lines(kc, z)
+        kp = Kernel("kalman_predict", ["z", "u"])
+        kp.lines += unpack
+        predict_lines(kp, p)
+        kp.lines.append(f"return ({''.join(f'{v}, ' for v in p)})")
+        kb = Kernel("kalman_predict_correct", ["z", "u", "y"])
+        kb.lines += unpack
+        predict_lines(kb, p)
+        correct_lines(kb, p)
+        self._correct_fn, self._predict_fn = kc.build(), kp.build()
+        self._predict_correct_fn = kb.build()
+
+    def set_model(self, model: LinearModel, keep: str = "estimate") -> None:
+        """Replace the plant model (same sizes); the steady-state gain is recomputed (e.g. after
+        an adapted parameter).
+
+        Args:
+            model: The new model.
+            keep: ``"estimate"``: the estimate ``z`` stays as it is. ``"outputs"``: ``z`` moves
+                to the estimate closest to it in the covariance's metric whose predicted
+                measurement under the new model equals that of ``z`` under the old one,
+                ``z += P C'^T (C' P C'^T)^-1 (y_old - y_new)`` (a noise-free correction by the
+                pseudo-measurement ``y_old``): what the sensors said is kept, so the filter
+                does not mistake the model change for a jump of the state. With an adapted
+                stiffness, e.g., the line stretch is rescaled so that the estimated line
+                force is unchanged.
+        """
         if (model.n, model.m, model.q, model.ny) != (self.n, self.m, self.q, self.ny):
             raise DimensionError(
                 f"the new model has sizes (n, m, q, ny) = {(model.n, model.m, model.q, model.ny)}"
                 f"; this filter's are {(self.n, self.m, self.q, self.ny)}."
             )
+        if keep not in ("estimate", "outputs"):
+            raise ParameterError(f"keep must be 'estimate' or 'outputs'; got {keep!r}.")
+        self._arrays()  # a predict still pending runs under the old model
+        y_old = self._predicted_outputs() if keep == "outputs" else None
         self._set_model(model)
         if self.steady_state:
             self._P = self._P_corr if self._corrected else self._P_pred
+        if y_old is not None:
+            C, P = self._Cz, self._P
+            PCT = P @ C.T
+            S = C @ PCT
+            dy = y_old - self._predicted_outputs()
+            if S.ndim == 2:  # one covariance (steady-state, or one copy)
+                dz = np.linalg.lstsq(S, dy.T, rcond=None)[0].T @ PCT.T
+            else:  # one per copy of a batch
+                X = np.linalg.solve(S, dy[..., None])[..., 0]
+                dz = np.einsum("bij,bj->bi", PCT, X)
+            self._z = self._z + dz
+
+    def _predicted_outputs(self) -> np.ndarray:
+        """``C z + D u + c_y`` of the current model, shape (..., ny)."""
+        y = self._z @ self._CzT + self._cy
+        if self._has_D:
+            y = y + self._u @ self._DT
+        return y
 
     # --- the two steps ---------------------------------------------------------------------
+
+    def _flush(self) -> None:
+        """Run a predict that :meth:`predict_floats` left pending."""
+        if self._pending is not None:
+            self._zl = self._predict_fn(self._zl, self._pending)
+            self._pending = None
+
+    def _arrays(self) -> None:
+        """Hand the estimate back from the float path to the arrays."""
+        self._flush()
+        if self._zl is not None:
+            self._z = np.array(self._zl, dtype=float)
+            self._u = np.array(self._ul, dtype=float)
+            self._zl = self._ul = None
 
     def predict(self, u: Any) -> None:
         """Move the estimate to the next sample under the input ``u`` held over the period."""
         uv = np.asarray(u, dtype=float)
         if uv.shape != self._u.shape:
             raise DimensionError(f"u must have shape {self._u.shape}; got {uv.shape}.")
+        if self.steady_state and self.batch is None:  # one arithmetic: the float kernels
+            self.predict_floats(uv.tolist())
+            return
+        self._arrays()
         self._u = uv
         z = self._z @ self._AdT
         z += uv @ self._BdT
@@ -260,6 +371,10 @@ class KalmanFilter:
         want = (*self._z.shape[:-1], self.ny)
         if yv.shape != want:
             raise DimensionError(f"y must have shape {want}; got {yv.shape}.")
+        if self.steady_state and self.batch is None:  # one arithmetic: the float kernels
+            self.correct_floats(yv.tolist())
+            return
+        self._arrays()
         r = yv - self._z @ self._CzT
         if self._has_D:
             r -= self._u @ self._DT
@@ -281,21 +396,66 @@ class KalmanFilter:
             self.gain = K
         self._corrected = True
 
+    # --- the two steps on plain floats (one copy, e.g. in cbfkit.simulate) -------------------
+
+    def correct_floats(self, y: Sequence[float]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """:meth:`correct` on ny plain floats; returns ``(x_hat, w_hat)`` as tuples of floats.
+
+        With the steady-state gain and no batch it runs generated straight-line code (the same
+        operations as :meth:`correct`, summed row by row; :mod:`cbfkit.estimation.floats`),
+        else :meth:`correct` itself. The caller checks that ``y`` is finite.
+        """
+        if len(y) != self.ny:
+            raise DimensionError(f"y must have {self.ny} entries; got {list(y)}.")
+        if self._pending is not None:  # the last predict and this correct in one call
+            z, w = self._predict_correct_fn(self._zl, self._pending, y)
+            self._pending = None
+        elif not self._kernels:
+            self.correct(np.asarray(y, dtype=float))
+            return tuple(self.x_hat.tolist()), tuple(self.w_hat.tolist())
+        else:
+            if self._zl is None:
+                self._zl, self._ul = self._z.tolist(), self._u.tolist()
+            z, w = self._correct_fn(self._zl, y, self._ul)
+        self._zl = z
+        self._P = self._P_corr
+        self._corrected = True
+        return z[: self.n], w
+
+    def predict_floats(self, u: Sequence[float]) -> None:
+        """:meth:`predict` under m plain floats (see :meth:`correct_floats`)."""
+        if not self._kernels:
+            self.predict(np.asarray(u, dtype=float))
+            return
+        if len(u) != self.m:
+            raise DimensionError(f"u must have {self.m} entries; got {list(u)}.")
+        if self._pending is not None:
+            self._flush()
+        elif self._zl is None:
+            self._zl = self._z.tolist()
+        # the predict runs with the next correct (predict_correct), or when the estimate is read
+        self._pending = self._ul = list(u)
+        self._P = self._P_pred
+        self._corrected = False
+
     # --- estimates -------------------------------------------------------------------------
 
     @property
     def x_hat(self) -> np.ndarray:
         """State estimate, shape (n,) (or (batch, n))."""
+        self._arrays()
         return self._z[..., : self.n].copy()
 
     @property
     def w_hat(self) -> np.ndarray:
         """Disturbance estimate, shape (q,) (or (batch, q))."""
+        self._arrays()
         return self._z[..., self.n :] @ self._Hw.T
 
     @property
     def z(self) -> np.ndarray:
         """The full augmented estimate ``[x; xi]``, shape (nz,) (or (batch, nz))."""
+        self._arrays()
         return self._z.copy()
 
     @property

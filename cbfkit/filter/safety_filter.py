@@ -187,6 +187,7 @@ class SafetyFilter:
 
             self._plain = qpstep.PlainStep(self._rows, self._solver.canon)
             self._all_finite = all_finite
+        self._cse = cse  # the fused observed step (fastpath.observed_step) compiles alike
         self._fused = (
             self._float_path
             and not self._solver.soft

@@ -18,7 +18,12 @@ and disturbance (``y_k = measurement(t_k, x_k, w_k)``), the estimator fuses ``y_
 ``w``; with ``margin=`` each barrier row is tightened by ``margin(x_hat, u_prev, w_hat,
 covariance)``), and the estimator is moved on with the applied input
 (:meth:`~cbfkit.estimation.Estimator.predict`). The :class:`Trajectory` then records ``x_hat``,
-``w_hat``, the measurements ``y`` and the margins beside the true ``x`` and ``w``.
+``w_hat``, the measurements ``y`` and the margins beside the true ``x`` and ``w``. When the
+estimator, the margin and the sensors offer methods on plain floats (``correct_floats`` /
+``predict_floats``, ``floats``; :mod:`cbfkit.estimation.base`) and the filter has a fused observed
+step (one input, ``solver="interval"``, :func:`cbfkit.filter.fastpath.observed_step`), a step
+runs on plain floats with the same results; a filter with ``disturbance="known"`` without an
+observer takes the same fused step with the true ``w``.
 
 For a :class:`~cbfkit.ControlAffineSystem` plant the Runge-Kutta step is generated code (fully
 unrolled, on plain floats; :func:`cbfkit.codegen.compile_rk_step`), so a step of a small plant
@@ -34,6 +39,7 @@ import math
 import operator
 import sys
 import time
+from array import array
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -42,6 +48,7 @@ import numpy as np
 
 from .. import codegen
 from ..errors import DimensionError, ParameterError, SimulationError, SolverError
+from ..filter import checks, fastpath
 from ..filter.safety_filter import SafetyFilter, Status
 from ..symbolic.systems import ControlAffineSystem
 
@@ -501,7 +508,7 @@ def simulate(
     nst = len(tab.c)
     xs_rec: list[Any] = [tuple(x)]
     rec: list[tuple[Any, ...]] = []
-    obs_rec: list[tuple[Any, ...]] = []
+    obs_rec = _ObservedRecord()
     h = dt / substeps
     bar = _Progress(n_steps, progress)
     clock = time.perf_counter
@@ -528,6 +535,7 @@ def simulate(
         show = bar.enabled
         if observer is not None:
             observe = observer.step
+            obs_put = obs_rec.put
         for k in range(n_steps):
             t = t0 + k * dt
             phase = "disturbance"
@@ -543,7 +551,7 @@ def simulate(
                         f"{exc}",
                         exc,
                     ) from exc
-                obs_rec.append(ob)
+                obs_put(ob)
             else:
                 phase = "controller"
                 c0 = clock()
@@ -606,7 +614,19 @@ def simulate(
 def _controller(controller: Any, known: bool, m: int | None) -> Callable[..., tuple[Any, ...]]:
     """``ctrl(x, t, w) -> (u, u_nominal, psi, status code, slack)`` on lists of floats."""
     if isinstance(controller, SafetyFilter):
-        return controller._simulation_step(known)
+        general = controller._simulation_step(known)
+        fused = fastpath.observed_step(controller) if known else None
+        if fused is None:
+            return general
+        no_margin = no_slack = (0.0,) * controller.nb
+
+        def known_w(x, t, w):  # the true w given to the filter: the fused step with w
+            r = fused(x, w, no_margin)
+            if r is None:
+                return general(x, t, w)  # raises the precise error, or reports infeasibility
+            return [r[0]], [r[1]], r[2], r[3], no_slack
+
+        return known_w
     width = [m]
 
     def ctrl(x, t, w):
@@ -692,7 +712,14 @@ def _check_observer(
 
 
 class _Observer:
-    """Sensors -> estimator -> controller at one step, on the estimates only."""
+    """Sensors -> estimator -> controller at one step, on the estimates only.
+
+    Two paths with the same results: the general one (arrays, :meth:`SafetyFilter.solve`) and,
+    when every piece offers one, a path on plain floats: the estimator's ``correct_floats`` /
+    ``predict_floats``, the margin's ``floats`` and the filter's fused observed step
+    (:func:`cbfkit.filter.fastpath.observed_step`); a step the fused code cannot decide (an
+    empty interval, a non-finite value) goes through :meth:`SafetyFilter.solve`, which reports.
+    """
 
     def __init__(
         self, measurement: Any, estimator: Any, margin: Any, controller: Any, m: int | None
@@ -705,19 +732,44 @@ class _Observer:
         self.ny: int | None = None
         self.u_prev: np.ndarray | None = None
         self.width: list[int | None] = [m]
+        fused = fastpath.observed_step(controller) if self.is_filter else None
+        floats = all(
+            callable(getattr(estimator, f, None)) for f in ("correct_floats", "predict_floats")
+        )
+        self.fused = fused if floats else None
+        self.step: Callable[..., tuple[Any, ...]] = self._general_step
+        if self.fused is not None:
+            nb = controller.nb
+            self._no_slack = (0.0,) * nb
+            self._zero_margin = (0.0,) * nb
+            self._u_floats: list[float] = [0.0] * controller.m
+            mf = getattr(margin, "floats", None)
+            self._margin_floats = mf if callable(mf) else None
+            self._margin_checked: Any = None
+            self.step = self._float_step_function()
 
-    def step(self, t: float, x: Any, w: Any) -> tuple[Any, ...]:
-        """``(u, u_nominal, psi, status code, slack, (x_hat, w_hat, y, margin))``."""
-        est = self.estimator
+    def _measure(self, t: float, x: Any, w: Any) -> list[float]:
         self.phase = "sensors"
-        y = np.asarray(self.measurement(t, np.array(x), np.array(w)), dtype=float).ravel()
-        yl = y.tolist()
+        y = self.measurement(t, np.array(x), np.array(w))
+        yl = y if type(y) is list else np.asarray(y, dtype=float).ravel().tolist()
+        if len(yl) != self.ny or not math.isfinite(sum(yl)):
+            return self._checked(yl)
+        return yl
+
+    def _checked(self, yl: list[float]) -> list[float]:
+        """The first measurement sets ny; later ones must have ny finite numbers."""
         if self.ny is None:
             self.ny = len(yl)
         if len(yl) != self.ny or not math.isfinite(sum(yl)):
             raise DimensionError(f"the sensors returned {yl}; expected {self.ny} finite number(s).")
+        return yl
+
+    def _general_step(self, t: float, x: Any, w: Any) -> tuple[Any, ...]:
+        """``(u, u_nominal, psi, status code, slack, (x_hat, w_hat, y, margin))``."""
+        est = self.estimator
+        yl = self._measure(t, x, w)
         self.phase = "estimator"
-        est.correct(y)
+        est.correct(np.array(yl))
         xh, wh = est.x_hat, est.w_hat
         xl, wl = xh.tolist(), wh.tolist()
         if not math.isfinite(sum(xl) + sum(wl)):
@@ -729,16 +781,7 @@ class _Observer:
             if self.margin is not None:
                 u_prev = self.u_prev if self.u_prev is not None else np.zeros(flt.m)
                 mg = self.margin(xh, u_prev, wh, est.covariance)
-            res = flt.solve(
-                xh, w=wh if self.known else None, t=t, margin=mg if self.margin else None
-            )
-            if res.status is Status.FAILED:  # a failed solve never reaches the plant silently
-                raise SolverError(f"the filter's solver failed (status FAILED) at x_hat = {xl}.")
-            ua = res.u
-            u = ua.tolist()
-            out: tuple[Any, ...] = (u, res.u_nominal.tolist(), tuple(res.psi.tolist()))
-            out += (res.status.value, tuple(res.slack.tolist()))
-            self.u_prev = ua
+            out, ua = self._solve(t, xh, wh, mg if self.margin else None)
         else:
             u = _plain_output(self.controller(t, xh), self.width)
             ua = np.array(u)
@@ -748,6 +791,119 @@ class _Observer:
         mgl = tuple(mg.tolist()) if isinstance(mg, np.ndarray) else tuple(mg)
         return (*out, (tuple(xl), tuple(wl), tuple(yl), mgl))
 
+    def _solve(self, t: float, xh: Any, wh: Any, mg: Any) -> tuple[tuple[Any, ...], np.ndarray]:
+        """The general filter step: ``((u, k, psi, status code, slack), u array)``."""
+        res = self.controller.solve(xh, w=wh if self.known else None, t=t, margin=mg)
+        if res.status is Status.FAILED:  # a failed solve never reaches the plant silently
+            raise SolverError(
+                f"the filter's solver failed (status FAILED) at x_hat = {np.asarray(xh).tolist()}."
+            )
+        ua = res.u
+        self.u_prev = ua
+        out = (ua.tolist(), res.u_nominal.tolist(), tuple(res.psi.tolist()))
+        return (*out, res.status.value, tuple(res.slack.tolist())), ua
+
+    def _float_step_function(self) -> Callable[..., tuple[Any, ...]]:
+        """:meth:`_general_step` on plain floats (the same values), as one closure: every
+        name it needs is bound once, and the phase is set only when a stage fails (a ``try``
+        costs nothing until it raises)."""
+        est, fused, known = self.estimator, self.fused, self.known
+        assert fused is not None
+        correct, predict = est.correct_floats, est.predict_floats
+        measure = getattr(self.measurement, "floats", None)
+        measure = measure if callable(measure) else None
+        zero, no_slack, has_margin = self._zero_margin, self._no_slack, self.margin is not None
+        margin = self._margin
+        isfinite = math.isfinite
+        state = self
+        no_w = ()
+
+        def step(t: float, x: Any, w: Any) -> tuple[Any, ...]:
+            try:
+                if measure is not None:
+                    yl = measure(t, x, w)
+                    if type(yl) is not list:
+                        yl = np.asarray(yl, dtype=float).ravel().tolist()
+                    if len(yl) != state.ny or not isfinite(sum(yl)):
+                        yl = state._checked(yl)
+                else:
+                    yl = state._measure(t, x, w)
+            except Exception:
+                state.phase = "sensors"
+                raise
+            try:
+                xl, wl = correct(yl)
+                if not isfinite(sum(xl) + sum(wl)):
+                    raise DimensionError(
+                        f"the estimate is not finite: x_hat = {list(xl)}, w_hat = {wl}."
+                    )
+            except Exception:
+                state.phase = "estimator"
+                raise
+            try:
+                mg = margin(xl, wl) if has_margin else zero
+                r = fused(xl, wl if known else no_w, mg)
+                if r is not None:
+                    u = [r[0]]
+                    out: tuple[Any, ...] = (u, [r[1]], r[2], r[3], no_slack)
+                else:  # the general path decides (and reports)
+                    mga = np.array(mg) if has_margin else None
+                    out, _ = state._solve(t, np.array(xl), np.array(wl), mga)
+                    u = out[0]
+                state._u_floats = u
+            except Exception:
+                state.phase = "controller"
+                raise
+            try:
+                predict(u)
+            except Exception:
+                state.phase = "estimator"
+                raise
+            return (*out, (xl, wl, tuple(yl), mg if has_margin else no_w))
+
+        return step
+
+    def _margin(self, xl: Any, wl: Any) -> tuple[float, ...]:
+        """This step's margin as nb floats, checked (finite, >= 0) unless it is the very
+        tuple checked at the previous step (a margin that reuses its value)."""
+        cov = self.estimator.covariance
+        if self._margin_floats is not None:
+            mg = self._margin_floats(xl, self._u_floats, wl, cov)
+            if mg is self._margin_checked:
+                return mg
+        else:
+            arr = self.margin(np.array(xl), np.array(self._u_floats), np.array(wl), cov)
+            mg = tuple(np.asarray(arr, dtype=float).ravel().tolist())
+        if len(mg) != len(self._zero_margin) or not (min(mg) >= 0.0 and math.isfinite(sum(mg))):
+            # the filter's own check gives the precise message
+            checks.margin(np.array(mg, dtype=float), (len(self._zero_margin),))
+            raise ParameterError(f"the margin must be finite and >= 0; got {list(mg)}.")
+        self._margin_checked = mg
+        return mg
+
+
+class _ObservedRecord:
+    """What the observer saw at each step, ``(x_hat, w_hat, y, margin)``, as raw doubles: the
+    values are copied out of their tuples at once (no float objects kept per step)."""
+
+    def __init__(self) -> None:
+        self.arrays = tuple(array("d") for _ in range(4))
+        xh, wh, ys, mg = (a.extend for a in self.arrays)
+
+        def put(ob: tuple[Any, ...]) -> None:
+            xh(ob[0])
+            wh(ob[1])
+            ys(ob[2])
+            mg(ob[3])
+
+        self.put = put
+
+    def rows(self, j: int, width: int, n_rows: int) -> np.ndarray:
+        """Field ``j`` as an (n_rows, width) array."""
+        if not width:
+            return np.zeros((n_rows, 0))
+        return np.frombuffer(self.arrays[j], dtype=float).reshape(n_rows, width).copy()
+
 
 def _flat(rows: Sequence[Sequence[float]], width: int) -> np.ndarray:
     """Rows of equal length as an (N, width) float array, without a per-row conversion."""
@@ -756,7 +912,7 @@ def _flat(rows: Sequence[Sequence[float]], width: int) -> np.ndarray:
     return out.reshape(n, width)
 
 
-def _assemble(xs, rec, t0, dt, plant, controller, obs=(), observer=None) -> Trajectory:
+def _assemble(xs, rec, t0, dt, plant, controller, obs=None, observer=None) -> Trajectory:
     n_done = len(rec)
     n = len(xs[0])
     is_filter = isinstance(controller, SafetyFilter)
@@ -779,17 +935,16 @@ def _assemble(xs, rec, t0, dt, plant, controller, obs=(), observer=None) -> Traj
     if observer is not None:
         est = observer.estimator
         nq = np.asarray(est.w_hat).size
-        ny = len(obs[0][2]) if obs else (observer.ny or 0)
+        ny = observer.ny or 0
         nmg = nb if observer.margin is not None else 0
-        xh, wh, ys, mgs = (list(map(operator.itemgetter(j), obs)) for j in range(4))
+        n_obs = len(obs.arrays[0]) // n
         extra = {
-            "x_hat": _flat(xh, n),
-            "w_hat": _flat(wh, nq),
-            "y": _flat(ys, ny),
-            "margin": _flat(mgs, nmg),
+            "x_hat": obs.rows(0, n, n_obs),
+            "w_hat": obs.rows(1, nq, n_obs),
+            "y": obs.rows(2, ny, n_obs),
+            "margin": obs.rows(3, nmg, n_obs),
             "output_names": tuple(getattr(observer.measurement, "names", ())),
         }
-        n_obs = len(obs)
         if n_obs < n_done:  # a failure after the observer's record: keep rows aligned
             for key in ("x_hat", "w_hat", "y", "margin"):
                 extra[key] = np.vstack(
