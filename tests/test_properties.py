@@ -439,27 +439,19 @@ def test_feasible_regression_cases_on_every_solver(name):
     assert not found, "\n".join(found)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (open, cbfkit/qp/exact.py): the closed form's projection u = k + t a "
-    "from k = -3e10 keeps u* = 1.7647 only to 4e-6, so the row 0.17 u - 0.3 >= 0 is left at "
-    "-6.9e-7 (1.1e-6 of its terms) and returned FILTERED",
-)
 def test_closed_form_keeps_the_row_under_a_3e10_nominal():
+    """Long profile: the closed form's projection from k = -3e10 left the row 0.17 u - 0.3 >= 0
+    at -6.9e-7 (1.1e-6 of its terms), FILTERED."""
     case = make_case([[0.17]], [-0.30000000000000004], [-3e10])
     res = solve_case(case, "closed_form")
     assert problems(case, res, reference(case)) == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (open, cbfkit/qp/exact.py interval_least_violating): the tolerance "
-    "that collects the minimisers of the violation is absolute (1e-12 (1 + best)), so with the "
-    "rows -3u - 1 >= 0 and 3u + 0.999997 >= 0 (a 3.3e-7 contradiction) the endpoint u = -1/3 "
-    "(violation 1e-11) passes as least-violating (5e-12) and is returned as nearest k",
-)
 @pytest.mark.parametrize("solver", ["interval", "auto"])
 def test_interval_least_violating_under_a_tiny_contradiction(solver):
+    """Long profile: rows -3u - 1 >= 0 and 3u + 0.999997 >= 0 (a 3.3e-7 contradiction); an
+    absolute tie tolerance let the endpoint u = -1/3 (violation 1e-11) pass as least-violating
+    (5e-12)."""
     case = make_case([[-3.0], [3.0]], [-1.0, 0.999997], [-3.0], P=[[10.0]])
     res = solve_case(case, solver)
     assert problems(case, res, reference(case)) == []
