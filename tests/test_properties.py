@@ -373,6 +373,13 @@ REGRESSIONS = {
         2.0,
         [1.5],
     ),
+    # long profile: u >= 10 with u <= 0.5 and k = -3e10: daqp's phase-1 point came back from
+    # the canonical form (centred on -3e10) at 0.5000038, outside the bound, and was returned
+    "bound-rounded-through-a-far-centre": (
+        make_case([[0.3]], [-3.0], [-3e10], hi=[0.5]),
+        9.5**2,  # (3 - 0.3 * 0.5) / ||A D^-1|| = 2.85 / 0.3
+        [0.5],
+    ),
 }
 
 

@@ -162,6 +162,9 @@ class QPSolver:
         v1, exact = self._lv_point_of_phase1(A, c, log)
         if v1 is None:
             return None
+        # within the bounds exactly (the canonical map back can round a bound's value: from a
+        # centre at -3e10, the bound 0.5 came back as 0.5000038)
+        v1 = np.minimum(np.maximum(v1, self.kkt.lo), self.kkt.hi)
         viol = self._violations(c, v1)
         margin = self._farkas_margin(c, v1, viol)
         if margin == 0.0 and not exact and np.any(viol > 0.0):
