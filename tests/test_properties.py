@@ -22,7 +22,7 @@ a quiet machine. For a long search, with shrinking to a minimal failing case::
     CBFKIT_HYPOTHESIS_PROFILE=long pytest tests/test_properties.py
 
 (``long``: 3000 examples per test, random seeds; ``CBFKIT_HYPOTHESIS_EXAMPLES=N`` overrides the
-count of either profile).
+count of either profile; ``CBFKIT_PROPERTY_SOLVERS=daqp,osqp`` restricts the solvers).
 """
 
 from __future__ import annotations
@@ -66,7 +66,15 @@ def _settings(index: int) -> settings:
     )
 
 
-SOLVERS = tuple(cbfkit.solvers())
+#: The solvers under test: every installed one, or those named in CBFKIT_PROPERTY_SOLVERS
+#: (comma-separated, e.g. to search one backend for longer).
+_ONLY = [s for s in os.environ.get("CBFKIT_PROPERTY_SOLVERS", "").split(",") if s]
+SOLVERS = tuple(s for s in cbfkit.solvers() if not _ONLY or s in _ONLY)
+if _ONLY and not SOLVERS:
+    raise ValueError(
+        f"CBFKIT_PROPERTY_SOLVERS={','.join(_ONLY)!r} names no installed solver; choose from "
+        f"{list(cbfkit.solvers())}"
+    )
 
 
 @pytest.fixture(autouse=True)
@@ -214,13 +222,6 @@ def test_every_solver_hard_qp_matches_exact_reference(case):
     _check_all_solvers(case)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (open): with one hard row infeasible inside the bounds and a nominal "
-    "of ~1e8, PIQP and ProxQP stop at their iteration limits in both the step and the "
-    "least-violation phase, and the reference cannot certify the claim, so the step is FAILED "
-    "instead of a certified INFEASIBLE (minimal case in the failure message)",
-)
 @_settings(1)
 @given(case=cases(slack=True))
 def test_every_solver_slack_qp_matches_exact_l1_reference(case):
@@ -234,12 +235,6 @@ class _Row(NamedTuple):
     slack: np.ndarray
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (open): opposed rows (an equality) with weight diag(1e6, 1e-6) and a "
-    "nominal of 3e8: the infeasible answer through the generic quadprog path is not the least "
-    "violating one (violation 4.1e12 against 3.8e12)",
-)
 @_settings(2)
 @given(case=cases(slack=False), shifts=st.lists(_coef, min_size=1, max_size=4))
 def test_solve_batch_matches_exact_reference(case, shifts):
@@ -250,7 +245,12 @@ def test_solve_batch_matches_exact_reference(case, shifts):
         for d in shifts
     ]
     X = np.stack([b.state() for b in batch])
+    note(
+        f"A={case.A.tolist()}, c={[b.c.tolist() for b in batch]}, k={case.k.tolist()}, "
+        f"P={case.P.tolist()}, lo={case.lo.tolist()}, hi={case.hi.tolist()}"
+    )
     refs = [reference(b) for b in batch]
+    note(f"references: {refs}")
     found: list[str] = []
     for solver in SOLVERS:
         if not case.applies(solver):
@@ -282,3 +282,183 @@ def test_reference_and_checks_catch_a_wrong_answer(solver):
     assert problems(case, res._replace(u=1.5 * res.u), ref)  # feasible, not optimal
     assert problems(case, res._replace(status=cbfkit.Status.INFEASIBLE), ref)
     assert problems(case, res._replace(status=cbfkit.Status.FAILED), ref)
+
+
+# --- regressions: the minimal cases the property tests found (issue 14) -----------------------
+
+_N1 = math.hypot(1.7e-3, 0.25e3)  # ||A_i D^-1|| of the ill-weighted opposed rows
+_A4 = [[0.1, -0.15], [-0.1, 0.15], [2.0, -0.5], [0.003, 0.0]]
+_P7 = np.array([[415.5562568110896, 316.8091238355876], [316.8091238355876, 254.14049261938786]])
+_GAP7 = 1.0 - 29999.993000000002 / 3e4  # the gap between s >= 1 and s <= 0.99999977
+
+#: name -> (case, the hand-derived least violation, the least-violating input or None)
+REGRESSIONS = {
+    # PIQP/ProxQP at their iteration limits in the step and in the least-violation phase; the
+    # relaxed QP's only point (u = 0.5, slack 3.75) was lost by the active-set repair
+    "slack-hard-row-out-of-bounds-1e8": (
+        make_case([[1.0], [-1.5]], [-3.0, -3.0], [1.7e8], lo=[-0.5], hi=[0.5], rho=[INF, 100.0]),
+        2.5**2,
+        [0.5],
+    ),
+    # quadprog's regularised phase 1 returned u = 3e8 (violation 4e12): rows 1.7 u1 - 0.25 u2
+    # = a with violations 3.6 - a and 4.2 + a, least at a = 0.3 (3.9 each, over ||A D^-1||)
+    "opposed-rows-weight-1e6-1e-6-nominal-3e8": (
+        make_case(
+            [[1.7, -0.25], [-1.7, 0.25]],
+            [-3.6, -4.2],
+            [3e8, 0.0],
+            P=np.diag([1e6, 1e-6]),
+            lo=[-1.0, -INF],
+            hi=[INF, 5.0],
+        ),
+        2 * (3.9 / _N1) ** 2,
+        None,
+    ),
+    # the seeded Bolt state of test_call_equals_solve_u: row 1 needs u <= -8.85e4, the bounds
+    # u >= 0; the far centre of the relaxed solve cost its answer's digits
+    "bolt-row-beyond-lower-bound": (
+        make_case(
+            [[166.66666667], [-166.66666667]],
+            [32753388.22351182, -14753388.22351182],
+            [1e4],
+            lo=[0.0],
+            hi=[2e5],
+        ),
+        (14753388.22351182 / 166.66666667) ** 2,
+        [0.0],
+    ),
+    # rows 0 and 1 contradict by 0.5 (distance); the nominal's 1e12 pull made every backend's
+    # answer hold to 1e-9 of the rows' 1e11 terms: FILTERED with a row at -0.09
+    "contradiction-under-1e12-nominal": (
+        make_case(_A4, [0.05, -0.14013878188659973, -0.25, -0.001], [3e12, 3e11], lo=[-5, -1]),
+        2 * 0.25**2,
+        None,
+    ),
+    # rows 1e6 u >= -3e6 and 1e6 u <= -3000001 contradict by 1e-6 of their terms: INFEASIBLE
+    # (certified to rounding) or FILTERED are both right, FAILED is not
+    "marginal-contradiction-1e6-rows": (
+        make_case([[1e6], [-1e6], [-2.0]], [3e6, -3000001.0, -0.5], [-3.0]),
+        2 * (0.5e-6) ** 2,
+        [-3.0000005],
+    ),
+    # found by the long profile: rows on u1 + u2 = s with s >= 1 and s <= 0.99999977, a dense
+    # weight and a 1e12 nominal; the rounding of the violations left A^T y at 1e-9 instead of
+    # 0, so the certificate was refused and the step FAILED
+    "marginal-parallel-rows-dense-weight-1e12-nominal": (
+        make_case(
+            [[-3e4, -3e4], [-3e3, -3e3], [3e4, 3e4], [-3e4, -3e4]],
+            [3e4, 3000.0003, -3e4, 29999.993000000002],
+            [2e12, 1e12],
+            P=_P7,
+            lo=[-5e5, -1e6],
+            hi=[0.5, 1.0],
+        ),
+        _GAP7**2 / (2 * (1 / _P7[0, 0] + 1 / _P7[1, 1])),
+        None,
+    ),
+    # long profile, batch: u <= -1 and u >= -0.999999 with the bound -5e5 on the other side;
+    # A^T y at rounding size (1.5e-16) times the far bound (5e5) swamped the 1e-6 contradiction
+    "marginal-contradiction-far-bound": (
+        make_case([[-3.0], [3.0]], [-3.0, 2.999997], [-3.0], lo=[-5e5], hi=[0.5]),
+        2 * (0.5e-6) ** 2,
+        [-0.9999995],
+    ),
+    # long profile, flaky: two void rows (0 >= 1) beside rows u >= 1.5 met at 1.5 - 7e-16; the
+    # rounding-sized violations of the met rows spoiled the void rows' certificate (FAILED on
+    # a filter's first solve only)
+    "void-rows-beside-met-rows": (
+        make_case(
+            [[2e6], [0.0], [2e7], [0.0]], [-3e6, -1.0, -3e7, -1.0], [-0.25], P=[[1e-6]], lo=[-1.0]
+        ),
+        2.0,
+        [1.5],
+    ),
+    # long profile: u >= 10 with u <= 0.5 and k = -3e10: daqp's phase-1 point came back from
+    # the canonical form (centred on -3e10) at 0.5000038, outside the bound, and was returned
+    "bound-rounded-through-a-far-centre": (
+        make_case([[0.3]], [-3.0], [-3e10], hi=[0.5]),
+        9.5**2,  # (3 - 0.3 * 0.5) / ||A D^-1|| = 2.85 / 0.3
+        [0.5],
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(REGRESSIONS))
+def test_regression_cases_on_every_solver(name):
+    """Each minimal case: the exact reference reproduces the hand-derived least violation, and
+    every solver's answer passes ``problems`` (safe, least-violating, certified status)."""
+    case, least, u_lv = REGRESSIONS[name]
+    ref = reference(case)
+    assert not ref.feasible
+    assert ref.violation == pytest.approx(least, rel=1e-6)
+    found: list[str] = []
+    for solver in SOLVERS:
+        if not case.applies(solver):
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
+            res = case.build(solver).solve(case.state())
+        found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+        if name.startswith("marginal"):
+            continue
+        if res.status is not cbfkit.Status.INFEASIBLE:
+            found.append(f"{solver}: status {res.status}, expected INFEASIBLE ({res.message})")
+        elif u_lv is not None and not np.allclose(res.u, u_lv, rtol=1e-9, atol=1e-12):
+            found.append(f"{solver}: u = {res.u.tolist()}, the least-violating input {u_lv}")
+    assert not found, "\n".join(found)
+
+
+#: name -> a feasible case the long profile found wrong, with its exact answer (u*, slack*)
+FEASIBLE_REGRESSIONS = {
+    # row -3u - 3 + s >= 0, u in [-0.5, 0.5] pulled to -0.5 by k = -3e10: s* = 1.5. Clarabel's
+    # s = 164.6 passed the degenerate-point check, whose tolerance followed the 6e16 pull on u
+    "slack-cost-under-3e10-nominal": (
+        make_case([[-3.0]], [-3.0], [-3e10], P=[[1e6]], lo=[-0.5], hi=[0.5], rho=[3.0]),
+        [-0.5],
+        [1.5],
+    ),
+    # long profile: two copies of 1.7 u >= 0 and a zero row, k = -3000: u* = 0 exactly. Rows
+    # with c = 0 have terms of the size of u itself, so the general iteration's answer from a
+    # far centre (-4.5e-13, or 1e-55 judged against terms of 1e-55) was refused: FAILED
+    "duplicate-rows-through-the-origin": (
+        make_case([[1.7], [1.7], [0.0]], [0.0, 0.0, 0.0], [-3000.0], P=[[100.0]]),
+        [0.0],
+        [0.0, 0.0, 0.0],
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(FEASIBLE_REGRESSIONS))
+def test_feasible_regression_cases_on_every_solver(name):
+    """Each minimal case: the exact reference matches the hand answer, every solver's too."""
+    case, u_star, s_star = FEASIBLE_REGRESSIONS[name]
+    ref = reference(case)
+    assert ref.feasible
+    np.testing.assert_allclose(ref.u, u_star, rtol=1e-12)
+    np.testing.assert_allclose(ref.sigma, s_star, rtol=1e-12)
+    found: list[str] = []
+    for solver in SOLVERS:
+        if case.applies(solver):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
+                res = case.build(solver).solve(case.state())
+            found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+    assert not found, "\n".join(found)
+
+
+def test_closed_form_keeps_the_row_under_a_3e10_nominal():
+    """Long profile: the closed form's projection from k = -3e10 left the row 0.17 u - 0.3 >= 0
+    at -6.9e-7 (1.1e-6 of its terms), FILTERED."""
+    case = make_case([[0.17]], [-0.30000000000000004], [-3e10])
+    res = solve_case(case, "closed_form")
+    assert problems(case, res, reference(case)) == []
+
+
+@pytest.mark.parametrize("solver", ["interval", "auto"])
+def test_interval_least_violating_under_a_tiny_contradiction(solver):
+    """Long profile: rows -3u - 1 >= 0 and 3u + 0.999997 >= 0 (a 3.3e-7 contradiction); an
+    absolute tie tolerance let the endpoint u = -1/3 (violation 1e-11) pass as least-violating
+    (5e-12)."""
+    case = make_case([[-3.0], [3.0]], [-1.0, 0.999997], [-3.0], P=[[10.0]])
+    res = solve_case(case, solver)
+    assert problems(case, res, reference(case)) == []

@@ -8,13 +8,17 @@ verified answer:
    then once cold: :meth:`cbfkit.qp.backends.base.Backend.attempt`);
 2. its answer is verified in the rows' own units, and polished to the exact optimum on its
    active set (:mod:`cbfkit.qp.verify`): only then is the status FILTERED or RELAXED;
-3. an infeasibility claim, a void row violated, or an answer that cannot be verified goes to
-   the least-violation phase: the least achievable violations are found by a second persistent
-   backend of the same kind (built on the first infeasible step, with one violation column per
-   row), the QP is re-solved with each row relaxed by exactly its violation, and the result is
-   verified like any answer. The QP is INFEASIBLE only if that least violation exceeds the
-   rows' own rounding (``FEAS_RTOL`` of each row's terms); else it was feasible and its
-   verified optimum is returned;
+3. an infeasibility claim, a void row violated, an answer that cannot be verified, or one
+   whose rows hold only to ``FEAS_RTOL`` (a row below zero beyond rounding, ``ROUND_RTOL``)
+   goes to the least-violation phase: the least-violating point is exact, whatever the
+   backend (a second persistent backend of this kind, with one violation column per row,
+   answers first, and its point is kept only if it meets the least-squares optimality
+   conditions to rounding; else the bounded least squares of the whitened violations is
+   solved by BVLS, :func:`least_violation_lsq`), the QP is re-solved with each row relaxed by
+   exactly its violation, and the result is verified like any answer. The QP is INFEASIBLE
+   only if the violations give a Farkas certificate in the rows' own units whose margin
+   exceeds their rounding and ``FEAS_RTOL`` of its terms (:meth:`QPSolver._farkas_margin`);
+   else it was feasible and its verified optimum is returned;
 4. a backend failure is answered by the reference solver (Clarabel at tight tolerances with an
    exact polish) on the same canonical data, verified the same way, with a one-time
    :class:`~cbfkit.errors.CBFKitWarning`;
@@ -40,7 +44,15 @@ from .backends import base
 from .canonical import Canonical
 from .problem import Layout
 from .result import QPResult, Status
-from .verify import FEAS_RTOL, KKT, Certified, infeasibility_certified, row_scale
+from .verify import (
+    FEAS_RTOL,
+    KKT,
+    ROUND_RTOL,
+    Certified,
+    farkas_margin,
+    row_scale,
+    rows_hold,
+)
 
 __all__ = ["QPSolver"]
 
@@ -89,6 +101,7 @@ class QPSolver:
         self.kkt = KKT(
             layout.P, layout.lb, layout.ub, layout.E, layout.weight, layout.cost, layout.lower
         )
+        self._E = np.ascontiguousarray(layout.E, dtype=np.float64)
         self._phase1: Any = None  # the least-violation backend, built on first use
         self._warned = False
         self.soft = bool(layout.slack_cols.size)
@@ -119,7 +132,7 @@ class QPSolver:
                 return self._failed(k, None, t0, iters, self._budget_reason(t0))
             if outcome == base.SOLVED:
                 cert = self.kkt.certify_z(k, A, c, z, cn)  # type: ignore[arg-type]
-                if cert is not None:
+                if cert is not None and rows_hold(A, self._E, c, cert.v, ROUND_RTOL):
                     return self._result(cert, Status.FILTERED, iters, t0)
                 log.append(f"{self.name}: {raw!r}, not verified in the rows' units")
             else:
@@ -144,16 +157,22 @@ class QPSolver:
         """The least-violation phase (module docstring, step 3); None when it found nothing."""
         cn = self.canon
         cn.uncap()
-        v1 = self._phase1_point(log)
-        if v1 is None:
-            return None
         M = self.kkt.M  # filled by certify, or now
         M[:, : self.m] = A
-        if not self.layout.na:
-            v1 = self._polish_lv(A, c, v1)
-        viol = np.maximum(-(M @ v1 + c), 0.0)
-        if cn.void.any():  # void rows: their violation is fixed, whatever the input
-            viol[cn.void] = np.maximum(-c[cn.void], 0.0)
+        v1, exact = self._lv_point_of_phase1(A, c, log)
+        if v1 is None:
+            return None
+        # within the bounds exactly (the canonical map back can round a bound's value: from a
+        # centre at -3e10, the bound 0.5 came back as 0.5000038)
+        v1 = np.minimum(np.maximum(v1, self.kkt.lo), self.kkt.hi)
+        viol = self._violations(c, v1)
+        margin = self._farkas_margin(c, v1, viol)
+        if margin == 0.0 and not exact and np.any(viol > 0.0):
+            # the certificate may need the exact point with the smallest terms
+            ve = self._exact_lv(c)
+            if ve is not None:
+                v1, viol = ve, self._violations(c, ve)
+                margin = self._farkas_margin(c, v1, viol)
         c2 = c + viol
         cn.relax(viol)
         z, _y, outcome, raw, it2, _ = self.backend.attempt(cn.q, cn.G, cn.h, cn.lb, cn.ub)
@@ -166,32 +185,130 @@ class QPSolver:
             cert = self.kkt.certify(k, A, c2, v1)
         if cert is None:  # the exact active-set iteration on the relaxed rows, from kb
             cert = self.kkt.certify(k, A, c2, self._start())
+        M[:, : self.m] = A
+        if margin <= LV_RTOL:
+            # no certificate of infeasibility beyond the phase-1 accuracy: is there a verified
+            # optimum (from the least-violating point the QP prefers, or from kb)?
+            for start in (cert.v if cert is not None else v1, self._start()):
+                opt = self.kkt.certify(k, A, c, start)
+                if opt is not None:
+                    return self._result(opt, Status.FILTERED, iters, t0)
+        if margin > FEAS_RTOL:
+            log.append(
+                f"infeasible: the least violation has a Farkas certificate (margin {margin:.3g} "
+                "of its terms)"
+            )
+            if cert is None:  # the least-violating point itself (not the QP's preferred one)
+                log.append(f"least-violation phase: relaxed QP {raw!r}, not verified")
+                cert = self._lv_point(c, v1)
+            return self._result(cert, Status.INFEASIBLE, iters, t0, "; ".join(log))
         if cert is None:
             log.append(f"least-violation phase: relaxed QP {raw!r}, not verified")
-            return None
-        M[:, : self.m] = A
-        r = M @ cert.v + c
-        sc = row_scale(M, c, cert.v)
-        worst = float(np.max(-r / np.maximum(sc, 1e-300), initial=-np.inf))
-        if worst <= LV_RTOL and not cn.any_void_bad:
-            # within the phase-1 solver's accuracy of feasible: is there a verified optimum?
-            cert2 = self.kkt.certify(k, A, c, cert.v)
-            if cert2 is not None:
-                return self._result(cert2, Status.FILTERED, iters, t0)
-        if worst > FEAS_RTOL or cn.any_void_bad:
-            # an inexact phase 1 can stop short of the least violation: a claim of infeasibility
-            # stands when the phase-1 violations, as multipliers, are a Farkas certificate in
-            # the rows' units; else only if the exact active-set iteration from the projected
-            # nominal finds no verified optimum either
-            y = viol / (cn.n * cn.n)  # phase 1's row multipliers, up to a positive factor
-            K = self.kkt
-            if not cn.any_void_bad and not infeasibility_certified(M, c, K.lo, K.hi, y):
-                alt = self.kkt.certify(k, A, c, self._start())
-                if alt is not None:
-                    return self._result(alt, Status.FILTERED, iters, t0)
-            return self._result(cert, Status.INFEASIBLE, iters, t0, "; ".join(log))
         log.append("feasible to rounding, but the optimum was not verified")
         return None
+
+    def _farkas_margin(self, c: np.ndarray, v1: np.ndarray, viol: np.ndarray) -> float:
+        """How surely the rows and bounds admit no point (:func:`farkas_margin`), from the
+        violations at the least-violating ``v1``; 0 when they give no certificate.
+
+        At an exact least-violating point, ``y_i = viol_i / n_i^2`` (``n_i`` the canonical row
+        norms) are Farkas multipliers: the least-squares optimality balances ``M^T y`` by the
+        bounds alone. Computed violations carry the rows' rounding, so ``M^T y`` may miss zero
+        on a column without the bound to balance it; ``y`` is then projected (in the rows'
+        normalised units, on its support) onto the combinations that leave those columns
+        exactly at zero, and that non-negative ``y`` is the candidate. Any ``y >= 0`` that
+        passes is a proof: the margin is a property of the QP in the rows' own units, not of
+        ``v1``, so a huge nominal's pull cannot hide a contradiction.
+        """
+        K, cn = self.kkt, self.canon
+        M, n = K.M, cn.n
+        # a violation within the rounding of its row's terms carries no information
+        noise = 8.0 * (K.nv + 1) * np.finfo(float).eps * row_scale(M, c, v1)
+        y = np.where(viol > noise, viol, 0.0) / (n * n)
+        S = np.flatnonzero(y > 0.0)
+        if not S.size:
+            return 0.0
+        plain = farkas_margin(M, c, K.lo, K.hi, y)
+        a = M[S].T @ y[S]
+        size = np.abs(M[S]).T @ y[S]
+        # columns whose combination must vanish: no bound on the side a points to, or a
+        # combination of rounding size (which a far bound would otherwise multiply)
+        Z = np.flatnonzero(
+            ((a > 0.0) & ~np.isfinite(K.hi))
+            | ((a < 0.0) & ~np.isfinite(K.lo))
+            | ((a != 0.0) & (np.abs(a) <= 1e-6 * size))
+        )
+        if not Z.size:
+            return plain
+        N = (M[S][:, Z] / n[S, None]).T  # (|Z|, |S|): combinations of the normalised rows
+        w = y[S] * n[S]
+        x, *_ = np.linalg.lstsq(N, N @ w, rcond=None)  # the part of w that moves columns Z
+        w = w - x
+        if np.any(w < 0.0):
+            return plain
+        yp = np.zeros_like(y)
+        yp[S] = w / n[S]
+        return max(plain, farkas_margin(M, c, K.lo, K.hi, yp))
+
+    def _lv_point(self, c: np.ndarray, v: np.ndarray) -> Certified:
+        """``v`` as an INFEASIBLE answer: its violated and binding rows, its bounds."""
+        K = self.kkt
+        r = K.M @ v + c
+        rows = np.flatnonzero(r <= FEAS_RTOL * row_scale(K.M, c, v)).tolist()
+        lower = np.flatnonzero(v <= K.lo).tolist()
+        upper = np.flatnonzero(v >= K.hi).tolist()
+        return Certified(v, K._encode(rows, lower, upper), 0)
+
+    def _lv_point_of_phase1(
+        self, A: np.ndarray, c: np.ndarray, log: list[str]
+    ) -> tuple[np.ndarray | None, bool]:
+        """An exact least-violating point, and whether it came from :meth:`_exact_lv`.
+
+        The persistent phase-1 backend (warm, cheap) is asked first; its point is kept when it
+        satisfies the least-squares optimality conditions to rounding (:func:`lsq_optimal`: an
+        active-set phase 1, or a polished interior-point one). Otherwise the exact bounded least
+        squares decides, independent of the backend; the reference's two phases are the last
+        resort.
+        """
+        cn = self.canon
+        v1 = self._phase1_point(log)
+        if v1 is not None:
+            if not self.layout.na:
+                v1 = self._polish_lv(A, c, v1)
+            z1 = np.minimum(np.maximum(self._canonical(v1), cn.lb), cn.ub)
+            if lsq_optimal(cn.G, cn.h, cn.lb, cn.ub, z1):
+                return v1, False
+        ve = self._exact_lv(c)
+        if ve is not None:
+            return ve, True
+        log.append("exact least-violation phase: no answer")
+        return (v1 if v1 is not None else self._reference_lv(log)), False
+
+    def _violations(self, c: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Each row's violation at ``v`` [row units]; a void row's is fixed by its offset."""
+        cn = self.canon
+        viol = np.maximum(-(self.kkt.M @ v + c), 0.0)
+        if cn.void.any():
+            viol[cn.void] = np.maximum(-c[cn.void], 0.0)
+        return viol
+
+    def _canonical(self, v: np.ndarray) -> np.ndarray:
+        """The canonical ``z`` of ``v = (u, a)`` in the rows' units (the inverse of
+        :meth:`~cbfkit.qp.canonical.Canonical.original`)."""
+        cn, m = self.canon, self.m
+        z = np.empty(cn.nz)
+        z[:m] = (v[:m] - cn.kb) * (cn.D if cn.whiten else 1.0) / cn.s
+        z[m:] = v[m:] / (cn.s * cn.cs)
+        return z
+
+    def _exact_lv(self, c: np.ndarray) -> np.ndarray | None:
+        """An exact least-violating point (rows' units), independent of the backend: the
+        least squares of the whitened violations ``(M v + c)_- / n_i`` within the bounds, by
+        :func:`least_violation_lsq` on the uncentred rows, so that its point has the smallest
+        terms and its violations (the Farkas multipliers, :meth:`_farkas_margin`) are exact to
+        the rows' rounding; None when it did not converge."""
+        K = self.kkt
+        return least_violation_lsq(K.M, c, self.canon.n, K.lo, K.hi)
 
     def _start(self) -> np.ndarray:
         """The start of the exact active-set iteration: the nominal projected onto the bounds,
@@ -261,7 +378,7 @@ class QPSolver:
             self._lb1 = np.zeros(nz + nr)
             self._ub1 = np.full(nz + nr, np.inf)
         if self._phase1 is False:
-            return self._reference_lv(log)
+            return None
         G1 = self._G1
         G1[:, :nz] = cn.G
         self._lb1[:nz] = cn.lb
@@ -274,7 +391,7 @@ class QPSolver:
             outcome, raw, z1 = base.FAILED, str(exc), None
         if outcome != base.SOLVED:
             log.append(f"phase 1: {raw!r}")
-            return self._reference_lv(log)
+            return None
         zz = np.minimum(np.maximum(z1[:nz], cn.lb), cn.ub)  # type: ignore[index]
         return cn.original(zz)
 
@@ -374,3 +491,70 @@ class QPSolver:
             CBFKitWarning,
             stacklevel=4,
         )
+
+
+# --- the exact least violation --------------------------------------------------------------
+
+
+def lsq_optimal(
+    G: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray, z: np.ndarray
+) -> bool:
+    """Whether ``z`` (within the bounds) minimises ``0.5 sum_i max(0, G_i z - h_i)^2`` over
+    ``lb <= z <= ub`` to rounding: the gradient ``G^T e`` (``e`` the violations) vanishes on
+    the free entries and points into the box at the bounds, each entry judged against its
+    own terms ``|G|^T e``."""
+    e = np.maximum(G @ z - h, 0.0)
+    g = G.T @ e
+    tol = 1e-9 * (np.abs(G).T @ e)
+    at_lo, at_hi = z <= lb, z >= ub
+    free = ~(at_lo | at_hi)
+    return not (
+        np.any(np.abs(g[free]) > tol[free])
+        or np.any(g[at_lo & ~at_hi] < -tol[at_lo & ~at_hi])
+        or np.any(g[at_hi & ~at_lo] > tol[at_hi & ~at_lo])
+    )
+
+
+def least_violation_lsq(
+    M: np.ndarray, c: np.ndarray, n: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray | None:
+    """A minimiser ``v`` of ``sum_i (max(0, -(M_i v + c_i)) / n_i)^2`` over ``lo <= v <= hi``.
+
+    With a slack ``p_i >= 0`` per row it is the bounded linear least squares
+    ``min sum_i ((M_i v + c_i) / n_i - p_i)^2`` (at its optimum ``p_i`` closes every satisfied
+    row and is 0 on the violated ones), solved by the bounded-variable active-set method
+    (BVLS, scipy), which ends with an exact (minimum-norm) least-squares solve on its free set:
+    the point nearest the origin, whose rows have the smallest terms. The columns are
+    equilibrated; variables fixed by ``lo == hi`` are eliminated first.
+
+    Args:
+        M: Rows, shape (nr, nv). c: offsets, shape (nr,). n: row weights, shape (nr,), > 0.
+        lo, hi: Bounds of v, shape (nv,) (``-inf`` / ``inf`` allowed).
+
+    Returns:
+        ``v`` of shape (nv,) within the bounds, or None when BVLS did not converge.
+    """
+    from scipy.optimize import lsq_linear
+
+    nr, nv = M.shape
+    fixed = lo >= hi
+    F = np.flatnonzero(~fixed)
+    v = np.where(fixed, lo, 0.0)
+    Mn = M / n[:, None]
+    b = -c / n
+    if fixed.any():
+        b = b - Mn[:, fixed] @ lo[fixed]
+    col = np.linalg.norm(Mn[:, F], axis=0)
+    S = np.where(col > 0.0, 1.0 / np.where(col > 0.0, col, 1.0), 1.0)
+    B = np.hstack([Mn[:, F] * S, -np.eye(nr)])
+    xlo = np.concatenate([lo[F] / S, np.zeros(nr)])
+    xhi = np.concatenate([hi[F] / S, np.full(nr, np.inf)])
+    try:
+        res = lsq_linear(B, b, bounds=(xlo, xhi), method="bvls", tol=1e-13, max_iter=50 * (nv + nr))
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    x = np.asarray(res.x, dtype=np.float64)
+    if res.status < 1 or not np.all(np.isfinite(x)):
+        return None
+    v[F] = np.minimum(np.maximum(x[: F.size] * S, lo[F]), hi[F])
+    return v

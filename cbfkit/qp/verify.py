@@ -17,16 +17,21 @@ accepts the point only when
 
 These are the KKT conditions of a convex QP, so the point is its optimum. A wrong active set
 (a scaled, stale or inaccurate answer) is repaired by adding the most violated row or dropping
-the most negative multiplier, a few times; if that does not converge, :func:`certify` returns
-None and the caller tries the next solver of its chain. No tolerance here is relative to the
-size of the correction or of any other row, so a huge nominal input or a row in 1e7 units
-cannot loosen the test of another row.
+the most negative multiplier, a few times; from a feasible candidate (e.g. the least-violating
+point, which satisfies the relaxed rows of the least-violation phase) the repair is a primal
+active-set method, whose every step stays feasible. Each equality solve is centred on the
+current iterate and, when the step is much longer than the answer (from the unconstrained
+optimum of a huge nominal), refined centred on the answer (up to three times), so no digit of
+a small answer is lost to a far centre. If the repair does not converge, :func:`certify`
+returns None and the caller tries the next solver of its chain. No tolerance here is relative
+to the size of the correction or of any other row, so a huge nominal input or a row in 1e7
+units cannot loosen the test of another row.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -38,9 +43,12 @@ __all__ = [
     "DUAL_RTOL",
     "FEAS_RTOL",
     "KKT",
+    "ROUND_RTOL",
     "Certified",
+    "farkas_margin",
     "infeasibility_certified",
     "row_scale",
+    "rows_hold",
 ]
 
 #: A row holds when its residual is >= -FEAS_RTOL times the size of its own terms.
@@ -49,11 +57,49 @@ FEAS_RTOL = 1e-9
 DUAL_RTOL = 1e-13
 #: A backend answer's row is read as active within this fraction of the row's terms.
 ACTIVE_RTOL = 1e-6
+#: A row below zero by more than this fraction of its terms is violated beyond the rounding of
+#: an exact solve (about 450 ulps): a verified answer with such a row is only feasible to
+#: FEAS_RTOL, and the pipeline asks the least-violation phase whether the rows contradict.
+ROUND_RTOL = 1e-13
 
 
 def row_scale(M: np.ndarray, c: np.ndarray, v: np.ndarray) -> np.ndarray:
     """The size of each row's own terms at ``v``: ``|c_i| + sum_j |M_ij v_j|``."""
     return np.abs(c) + np.abs(M) @ np.abs(v)
+
+
+def _rows_hold(A: np.ndarray, E: np.ndarray, c: np.ndarray, v: np.ndarray, rtol: float) -> bool:
+    nr, m = A.shape
+    na = E.shape[1]
+    for i in range(nr):
+        r = c[i]
+        sc = abs(c[i])
+        for j in range(m):
+            t = A[i, j] * v[j]
+            r += t
+            sc += abs(t)
+        for j in range(na):
+            t = E[i, j] * v[m + j]
+            r += t
+            sc += abs(t)
+        if r < -rtol * sc:
+            return False
+    return True
+
+
+_compiled: dict[str, Any] = {}
+
+
+def rows_hold(A: np.ndarray, E: np.ndarray, c: np.ndarray, v: np.ndarray, rtol: float) -> bool:
+    """Whether every row ``A_i u + E_i a + c_i`` (``v = (u, a)``) is ``>= -rtol`` times its
+    own terms ``|c_i| + sum_j |M_ij v_j|`` (compiled on first use: numba is imported with the
+    first QP filter, not with cbfkit)."""
+    f = _compiled.get("rows_hold")
+    if f is None:
+        import numba
+
+        f = _compiled["rows_hold"] = numba.njit(cache=True, nogil=True)(_rows_hold)
+    return bool(f(A, E, c, v, rtol))
 
 
 @dataclass(slots=True, eq=False)
@@ -176,12 +222,19 @@ class KKT:
         Bl = [int(j) for j in np.flatnonzero(v - lo <= vs)]
         Bu = [int(j) for j in np.flatnonzero(hi - v <= vs) if j not in Bl]
         v_in = v.copy()
-        feasible = False  # whether v is a feasible iterate (then steps keep it feasible)
+        # whether v is a feasible iterate: then the iteration is a primal active-set method
+        # (every step stays feasible, so it cannot wander off), else it first looks for a
+        # feasible point by adding the most violated constraint
+        feasible = bool(np.min(r / np.maximum(sc, 1e-300), initial=0.0) >= -FEAS_RTOL)
         for it in range(self.maxit):
-            for j, rows in self._linear:
-                if j not in Bl and j not in Bu and not any(i in W for i in rows):
-                    Bl.append(j)
-            sol = self._solve_eq(c, W, Bl, Bu, v)
+            # a zero-weight column none of whose rows is in the working set is pinned at its
+            # lower bound for this solve only: once one of its rows enters, the row sets it
+            pins = [
+                j
+                for j, rows in self._linear
+                if j not in Bl and j not in Bu and not any(i in W for i in rows)
+            ]
+            sol = self._solve_eq(c, W, Bl + pins, Bu, v)
             if sol is None:
                 return self._candidate(v_in, c)
             v_eq, lam, g, _eq = sol
@@ -223,26 +276,26 @@ class KKT:
                 v = v_eq
             else:
                 v = v_eq
-                r = M @ v + c
-                sc = row_scale(M, c, v)
-                rel = r / np.maximum(sc, 1e-300)
-                worst = int(np.argmin(rel)) if self.nr else -1
-                over_lo = lo - v
-                over_hi = v - hi
-                bscale = np.maximum(np.abs(v), 1e-300)
-                jl = int(np.argmax(over_lo / bscale))
-                ju = int(np.argmax(over_hi / bscale))
-                vio_row = -rel[worst] if worst >= 0 else 0.0
-                vio_lo = over_lo[jl] / bscale[jl]
-                vio_hi = over_hi[ju] / bscale[ju]
+                vio_row, worst, vio_lo, jl, vio_hi, ju = self._worst(v, c)
+                if vio_row > FEAS_RTOL and worst in W and vio_row >= max(vio_lo, vio_hi):
+                    # a row the solve imposed is left violated: the rounding of a step from a
+                    # far centre (a row through the origin is violated by any negative
+                    # rounding). The same set solved centred on the origin is exact there
+                    sol0 = self._solve_eq(c, W, Bl + pins, Bu, np.zeros(self.nv))
+                    if sol0 is not None:
+                        w0 = self._worst(sol0[0], c)
+                        if max(w0[0], w0[2], w0[4]) <= FEAS_RTOL:
+                            v_eq, lam, g, _eq = sol0
+                            v = v_eq
+                            vio_row, worst, vio_lo, jl, vio_hi, ju = w0
                 if max(vio_row, vio_lo, vio_hi) > FEAS_RTOL:
                     if vio_row >= max(vio_lo, vio_hi):
                         if worst not in W:
                             W.append(worst)
                         fixed = Bl + Bu
                         if len(fixed) == self.nv:  # nothing free to move: release one variable
-                            j = max(fixed, key=lambda j: abs(M[worst, j]))
-                            (Bl if j in Bl else Bu).remove(j)
+                            jr = max(fixed, key=lambda i: abs(M[worst, i]))
+                            (Bl if jr in Bl else Bu).remove(jr)
                     elif vio_lo >= vio_hi:
                         Bl.append(jl)
                     else:
@@ -259,15 +312,17 @@ class KKT:
             if W:
                 nM = np.abs(M[W] * self.S).max(axis=1)
                 cand += [(float(lam[i] * nM[i]), "row", i) for i in range(len(W))]
-            cand += [(float(g[j] * self.S[j]), "lo", j) for j in Bl]
+            cand += [(float(g[j] * self.S[j]), "lo", j) for j in Bl + pins]
             cand += [(float(-g[j] * self.S[j]), "hi", j) for j in Bu]
             neg = min(cand, default=(0.0, "", -1))
-            if neg[0] < -tol and (len(W) + len(Bl) + len(Bu) > 1):
+            if neg[0] < -tol and (len(W) + len(Bl) + len(pins) + len(Bu) > 1):
                 # a degenerate point (more active constraints than it needs) has many
                 # multipliers: ask whether any non-negative ones exist before moving
                 if self._nnls_ok(v, r, sc, g + (M[W].T @ lam if W else 0.0), tol):
                     neg = (0.0, "", -1)
             if neg[0] < -tol:
+                if neg[1] == "lo" and neg[2] in pins:
+                    return self._candidate(v_in, c)  # a column whose cost falls without end
                 if neg[1] == "row":
                     del W[neg[2]]
                 elif neg[1] == "lo":
@@ -283,9 +338,13 @@ class KKT:
                 same = self._candidate(v_in, c)
                 if same is not None:
                     return same
-            act = [i for i in W if r[i] <= 1e-9 * sc[i]]
+            # a row of the working set is active when its residual is within rounding of its
+            # terms at v or at the candidate the solve started from (a row through the origin
+            # solved to 1e-55 has terms of 1e-55 at v, and is active)
+            sa = sc + np.abs(M) @ np.abs(v_in)
+            act = [i for i in W if r[i] <= 1e-9 * sa[i]]
             if any(
-                lam[j] * float(np.abs(M[i] * self.S).max()) > tol and r[i] > 1e-9 * sc[i]
+                lam[j] * float(np.abs(M[i] * self.S).max()) > tol and r[i] > 1e-9 * sa[i]
                 for j, i in enumerate(W)
             ):
                 return self._candidate(v_in, c)  # complementarity fails: the solve was not exact
@@ -318,6 +377,21 @@ class KKT:
         if count == self._kernels.NONFINITE:
             return None
         return self.certify(k, A, c, cn.original(z))
+
+    def _worst(self, v: np.ndarray, c: np.ndarray) -> tuple[float, int, float, int, float, int]:
+        """The worst relative violations at ``v``: of a row (in its own terms), of a lower and
+        of an upper bound, each with its index."""
+        M, lo, hi = self.M, self.lo, self.hi
+        r = M @ v + c
+        rel = r / np.maximum(row_scale(M, c, v), 1e-300)
+        worst = int(np.argmin(rel)) if self.nr else -1
+        bscale = np.maximum(np.abs(v), 1e-300)
+        over_lo = (lo - v) / bscale
+        over_hi = (v - hi) / bscale
+        jl = int(np.argmax(over_lo))
+        ju = int(np.argmax(over_hi))
+        vio_row = float(-rel[worst]) if worst >= 0 else 0.0
+        return vio_row, worst, float(over_lo[jl]), jl, float(over_hi[ju]), ju
 
     def _dual_tol(self, v: np.ndarray) -> float:
         """The multipliers' tolerance: DUAL_RTOL of the whitened gradient terms' size."""
@@ -357,25 +431,35 @@ class KKT:
     ) -> bool:
         """Whether ``grad = Q v + f`` is a non-negative combination of the gradients of the
         constraints active at ``v`` (rows within rounding of equality, variables at a bound),
-        to ``tol``: the KKT condition at a degenerate point."""
+        to ``tol``: the KKT condition at a degenerate point.
+
+        The residual must also be small in each variable's own terms (``1e-9`` of
+        ``|Q_j| |v| + |f_j|`` plus its part of the combination): ``tol`` follows the largest
+        gradient entry, which a huge nominal's pull on an input makes large enough to hide an
+        l1 slack's whole cost (a slack far above its row then passed as optimal).
+        """
         from scipy.optimize import nnls
 
-        M = self.M
+        M, S = self.M, self.S
         act = np.flatnonzero(r <= 1e-9 * np.maximum(sc, 1e-300))
         cols = [M[i] for i in act]
         eye = np.eye(self.nv)
         cols += [eye[j] for j in np.flatnonzero(v <= self.lo)]
         cols += [-eye[j] for j in np.flatnonzero(v >= self.hi)]
+        gs = grad * S
+        own = S * (np.abs(self.Q) @ np.abs(v) + np.abs(self.f))
         if not cols:
-            return bool(np.abs(grad).max(initial=0.0) <= tol)
-        J = np.array(cols).T * self.S[:, None]  # (nv, na), whitened: grad = J lam, lam >= 0
+            return bool(np.abs(gs).max(initial=0.0) <= tol and np.all(np.abs(gs) <= 1e-9 * own))
+        J = np.array(cols).T * S[:, None]  # (nv, na), whitened: grad = J lam, lam >= 0
         nJ = np.linalg.norm(J, axis=0)
         nJ[nJ == 0.0] = 1.0
+        Jn = J / nJ
         try:
-            _lam, res = nnls(J / nJ, grad * self.S)
+            lam, res = nnls(Jn, gs)
         except (RuntimeError, ValueError):
             return False
-        return bool(res <= tol)
+        rho = Jn @ lam - gs
+        return bool(res <= tol and np.all(np.abs(rho) <= 1e-9 * (own + np.abs(Jn) @ lam)))
 
     def _solve_eq(
         self, c: np.ndarray, W: list[int], Bl: list[int], Bu: list[int], at: np.ndarray
@@ -422,8 +506,6 @@ class KKT:
             # lost to the size of the correction or of the nominal
             vref = v.copy()
             vref[F] = np.minimum(np.maximum(at[F], self.lo[F]), self.hi[F])
-            gq = SF * (Q[F] @ vref + f[F])  # scaled gradient at the centre
-            rc = -R * (c[rows] + M[rows] @ vref)
             Qs = SF[:, None] * Q[np.ix_(F, F)] * SF[None, :]
             # null-space method: MF^T = [Y Z] [R_; 0]; a nominal's huge pull along the rows'
             # normals then never mixes into the step along the rows
@@ -433,21 +515,31 @@ class KKT:
                 if float(np.abs(np.diag(Rw)).min()) <= 1e-12:
                     return None
                 Y, Z = Qfull[:, :nw], Qfull[:, nw:]
-                dY = np.linalg.solve(Rw.T, rc)
-                y = Y @ dY
             else:
                 Z = np.eye(nf)
-                y = np.zeros(nf)
-            if Z.shape[1]:
-                ZQZ = Z.T @ Qs @ Z
-                try:
-                    dZ = np.linalg.solve(ZQZ, -(Z.T @ (gq + Qs @ y)))
-                except np.linalg.LinAlgError:
+            ZQZ = Z.T @ Qs @ Z if Z.shape[1] else None
+            # a step much longer than the answer (from a far iterate, e.g. the unconstrained
+            # optimum of a huge nominal) loses the answer's digits to the centre's size: the
+            # same factorisations are applied again, centred on the answer (iterative
+            # refinement), until the centre is within a few times the answer's size
+            for _refine in range(3):
+                gq = SF * (Q[F] @ vref + f[F])  # scaled gradient at the centre
+                rc = -R * (c[rows] + M[rows] @ vref)
+                y = Y @ np.linalg.solve(Rw.T, rc) if nw else np.zeros(nf)
+                if ZQZ is not None:
+                    try:
+                        dZ = np.linalg.solve(ZQZ, -(Z.T @ (gq + Qs @ y)))
+                    except np.linalg.LinAlgError:
+                        return None
+                    y = y + Z @ dZ
+                if not np.all(np.isfinite(y)):
                     return None
-                y = y + Z @ dZ
-            if not np.all(np.isfinite(y)):
-                return None
-            v[F] = vref[F] + SF * y
+                vF = vref[F] + SF * y
+                far = float(np.abs(vref[F]).max(initial=0.0))
+                if far <= 4.0 * float(np.abs(vF).max(initial=0.0)) or not np.any(SF * y):
+                    break
+                vref[F] = vF
+            v[F] = vF
             if nw:
                 mu = np.linalg.solve(Rw, Y.T @ (Qs @ y + gq))
                 lam[keep] = R * mu
@@ -457,28 +549,42 @@ class KKT:
         return v, lam, g, bool(nf)
 
 
-def infeasibility_certified(
+def farkas_margin(
     M: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray, y: np.ndarray
-) -> bool:
-    """Whether ``y >= 0`` proves that no ``v`` in ``[lo, hi]`` satisfies ``M v + c >= 0``.
+) -> float:
+    """How surely ``y >= 0`` proves that no ``v`` in ``[lo, hi]`` satisfies ``M v + c >= 0``.
 
     Farkas: if ``max over the box of y^T (M v + c) < 0``, some row is violated at every point
     of the box. The maximum is ``y^T c + sum_j max(a_j lo_j, a_j hi_j)`` with ``a = M^T y``; an
     entry of ``a`` within rounding of zero (``1e-12`` of ``|M|^T y``) counts as zero, and the
-    maximum must be below ``-FEAS_RTOL`` of the terms' size (the rows' own rounding), so a
-    step that is infeasible only to rounding is not certified.
+    maximum must be below ``-FEAS_RTOL`` of the terms' size (``|c|^T y + sum_j |max(a_j lo_j,
+    a_j hi_j)|``, the rows' own rounding), so a step that is infeasible only to rounding is not
+    certified.
+
+    Returns:
+        ``-max`` over the terms' size (> FEAS_RTOL) when certified, else 0.
     """
     if not (np.all(y >= 0.0) and np.any(y > 0.0)):
-        return False
+        return 0.0
     a = M.T @ y
     a = np.where(np.abs(a) <= 1e-12 * (np.abs(M).T @ y), 0.0, a)
     with np.errstate(invalid="ignore"):
         top = np.where(a > 0.0, a * hi, np.where(a < 0.0, a * lo, 0.0))
     if not np.all(np.isfinite(top)):
-        return False  # the box is unbounded along the combination: no certificate
+        return 0.0  # the box is unbounded along the combination: no certificate
     total = float(y @ c + top.sum())
     size = float(y @ np.abs(c) + np.abs(top).sum())
-    return total < -FEAS_RTOL * size
+    if not total < -FEAS_RTOL * size:
+        return 0.0
+    return -total / size
+
+
+def infeasibility_certified(
+    M: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray, y: np.ndarray
+) -> bool:
+    """Whether ``y >= 0`` proves that no ``v`` in ``[lo, hi]`` satisfies ``M v + c >= 0``
+    (:func:`farkas_margin` with ``a`` zero within ``1e-12`` of ``|M|^T y``)."""
+    return farkas_margin(M, c, lo, hi, y) > 0.0
 
 
 def _independent(A: np.ndarray) -> np.ndarray:
