@@ -854,7 +854,8 @@ class _KalmanObserver:
             margin = RobustMargin.for_filter(flt, self.kappa, uncertain=[bolt.symbols.k2])
             self.margins = _UncertainMargins(margin, self.kalman.m["cov"], pc.k2)
             lin = bolt.linearisation(pc)
-            stiff = [bolt.StiffnessEstimator(pc.k2, dt) for _ in cells]
+            # the cells' estimators start alike (the controller's k2): one, read by _Stiffness
+            stiff = [bolt.StiffnessEstimator(pc.k2, dt)] * len(cells)
             template = bolt.AdaptiveStiffness(filters[0], lin, stiff[0])
             scratch = [bolt.kalman_estimator(pc, dt, self.levels, c["hs"], c["tp"]) for c in cells]
             self.adaptive = _Adaptive(
