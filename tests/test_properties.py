@@ -34,6 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
+from conftest import is_tested_backend
 from hypothesis import HealthCheck, Phase, given, note, settings
 from hypothesis import strategies as st
 from qp_cases import Case, alarm, make_case, problems, reference, solve_case
@@ -66,10 +67,15 @@ def _settings(index: int) -> settings:
     )
 
 
-#: The solvers under test: every installed one, or those named in CBFKIT_PROPERTY_SOLVERS
+#: The solvers under test: every installed one (slow generic backends only with
+#: CBFKIT_TEST_GENERIC=all, as in the other suites), or those named in CBFKIT_PROPERTY_SOLVERS
 #: (comma-separated, e.g. to search one backend for longer).
 _ONLY = [s for s in os.environ.get("CBFKIT_PROPERTY_SOLVERS", "").split(",") if s]
-SOLVERS = tuple(s for s in cbfkit.solvers() if not _ONLY or s in _ONLY)
+SOLVERS = tuple(
+    s
+    for s in cbfkit.solvers()
+    if (s in _ONLY if _ONLY else s in ("auto", "interval", "closed_form") or is_tested_backend(s))
+)
 if _ONLY and not SOLVERS:
     raise ValueError(
         f"CBFKIT_PROPERTY_SOLVERS={','.join(_ONLY)!r} names no installed solver; choose from "
