@@ -135,6 +135,18 @@ class QPSolver:
                 if cert is not None and rows_hold(A, self._E, c, cert.v, ROUND_RTOL):
                     return self._result(cert, Status.FILTERED, iters, t0)
                 log.append(f"{self.name}: {raw!r}, not verified in the rows' units")
+                if self.backend.stateful:
+                    # a warm state left by earlier steps can make a 'solved' answer poor: the
+                    # same QP once more from a reset native state before the slow links
+                    z, _y, outcome, raw, it2, _dt = self.backend.attempt_cold(
+                        cn.q, cn.G, cn.h, cn.lb, cn.ub
+                    )
+                    iters += it2
+                    if outcome == base.SOLVED:
+                        cert = self.kkt.certify_z(k, A, c, z, cn)  # type: ignore[arg-type]
+                        if cert is not None and rows_hold(A, self._E, c, cert.v, ROUND_RTOL):
+                            return self._result(cert, Status.FILTERED, iters, t0)
+                    log.append(f"{self.name} (cold): {raw!r}, not verified")
             else:
                 log.append(f"{self.name}: {base._OUTCOME_NAMES[outcome]} ({raw!r})")
             # any outcome: the least-violation phase certifies infeasibility or finds the

@@ -335,6 +335,16 @@ class Backend:
             att = (*att[:5], att[5] + spent)
         return att
 
+    def attempt_cold(
+        self, q: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray
+    ) -> Attempt:
+        """:meth:`attempt` from a reset native state only (the caller's re-solve of an answer
+        it could not verify); the same return value."""
+        b = self._bound
+        if b is None or q is not b[0] or G is not b[1] or h is not b[2]:
+            self._check_shapes(q, G, h, lb, ub)
+        return self._checked(self._solve_cold(q, G, h, lb, ub))
+
     def _checked(self, att: Any) -> Attempt:
         """A native answer with a usable ``z`` (finite, shape (nz,)), or a FAILED attempt."""
         try:

@@ -147,8 +147,12 @@ class OsqpBackend(Backend):
 
         Px, Pi, Pp, ps = self._P
         Ai, Ap, as_ = self._A
+        import osqp
+
         P = sparse.csc_matrix((Px, Pi, Pp), shape=ps)
         A = sparse.csc_matrix((self._Ax.copy(), Ai, Ap), shape=as_)
+        if self._ready:  # a cold start is a new native solver: nothing of the old one is kept
+            self.native = osqp.OSQP(algebra="builtin")
         self.native.setup(P, self._q, A, self._l, self._u, **self.options)
         self._fast = getattr(self.native, "_solver", None)
         self._ready = True
