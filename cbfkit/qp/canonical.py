@@ -44,8 +44,7 @@ class Canonical:
         q, G, h, lb, ub: This step's canonical data (refilled by :meth:`fill`).
         s: This step's scale; ``n`` the row norms; ``kb`` the projected nominal.
         void: Rows no variable can move (``A_i = 0`` and no column), this step.
-        void_bad: The void rows that are violated (the step is then infeasible).
-        any_void_bad: Whether any row of ``void_bad`` is set.
+        any_void_bad: Whether a void row is violated (the step is then infeasible).
         capped: Whether a row's right-hand side was capped at :data:`H_CAP` (``h_full`` keeps
             the uncapped values).
         scalars: ``[s, capped]`` (the kernels read the scale from it).
@@ -100,7 +99,7 @@ class Canonical:
         self.q, self.h, self.kb, self.n, self.cs = w["q"], w["h"], w["kb"], w["n"], w["cs"]
         self.G = w["G"].reshape(nr, nz)
         self.lb, self.ub, self.h_full = w["lb"], w["ub"], w["h_full"]
-        self._void, self._void_bad, self.scalars = w["void"], w["void_bad"], w["scalars"]
+        self._void, self.scalars = w["void"], w["scalars"]
         self.lb[...] = -np.inf
         self.ub[...] = np.inf
         w["none"][...] = -np.inf
@@ -120,10 +119,6 @@ class Canonical:
     @property
     def void(self) -> np.ndarray:
         return self._void != 0.0
-
-    @property
-    def void_bad(self) -> np.ndarray:
-        return self._void_bad != 0.0
 
     def fill(self, k: np.ndarray, A: np.ndarray, c: np.ndarray) -> None:
         """Fill the canonical data for the step ``(k, A, c)`` (all finite, float64)."""

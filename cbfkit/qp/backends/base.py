@@ -325,9 +325,7 @@ class Backend:
             DimensionError: wrong shapes of the data (before any native call).
             SolverError: the native solver raised (chained).
         """
-        b = self._bound
-        if b is None or q is not b[0] or G is not b[1] or h is not b[2]:
-            self._check_shapes(q, G, h, lb, ub)
+        self._check_unless_bound(q, G, h, lb, ub)
         att = self._checked(self._solve(q, G, h, lb, ub))
         if att[2] != SOLVED and self.stateful:
             spent = att[5]
@@ -340,10 +338,16 @@ class Backend:
     ) -> Attempt:
         """:meth:`attempt` from a reset native state only (the caller's re-solve of an answer
         it could not verify); the same return value."""
+        self._check_unless_bound(q, G, h, lb, ub)
+        return self._checked(self._solve_cold(q, G, h, lb, ub))
+
+    def _check_unless_bound(
+        self, q: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray
+    ) -> None:
+        """:meth:`_check_shapes`, skipped for the arrays checked once by :meth:`bind`."""
         b = self._bound
         if b is None or q is not b[0] or G is not b[1] or h is not b[2]:
             self._check_shapes(q, G, h, lb, ub)
-        return self._checked(self._solve_cold(q, G, h, lb, ub))
 
     def _checked(self, att: Any) -> Attempt:
         """A native answer with a usable ``z`` (finite, shape (nz,)), or a FAILED attempt."""
