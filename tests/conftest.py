@@ -32,6 +32,20 @@ def require_tested_backend(name: str) -> None:
         pytest.skip(f"generic backend {name!r}: set CBFKIT_TEST_GENERIC=all to test it (slow)")
 
 
+def takes_slack(name: str) -> bool:
+    """Whether a solver takes l1 slack columns (a QP backend that needs a positive definite
+    Hessian does not: their Hessian entries are 0)."""
+    from cbfkit.qp import registry
+
+    return name in ("auto", *registry.EXACT) or not registry.info(name).definite
+
+
+def require_slack(name: str) -> None:
+    """Skip, visibly, a solver that does not take l1 slack columns."""
+    if not takes_slack(name):
+        pytest.skip(f"{name!r} needs a positive definite Hessian: it takes no l1 slack")
+
+
 BOLT = {"m1": 221e3, "k1": 1225e3, "d1": 5e3, "m2": 3e3, "k2": 500e3, "d2": 0.5e3}
 
 

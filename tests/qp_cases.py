@@ -41,6 +41,7 @@ from fractions import Fraction
 
 import numpy as np
 import sympy as sp
+from conftest import takes_slack
 
 import cbfkit
 from cbfkit import Status
@@ -132,6 +133,8 @@ class Case:
             return self.m == 1
         if solver == "closed_form":
             return self.nb == 1 and not self.bounded
+        if self.rho is not None and np.isfinite(self.rho).any():
+            return takes_slack(solver)
         return True
 
     def build(self, solver: str, **kw) -> cbfkit.SafetyFilter:

@@ -14,6 +14,7 @@ import pytest
 from conftest import qp_enumerate, require_tested_backend
 
 from cbfkit.errors import CBFKitWarning, DimensionError, SolverError, SolverNotFound
+from cbfkit.qp import registry
 from cbfkit.qp.backends import KNOWN, available, least_violating, make
 from cbfkit.qp.backends.base import CLAIMS_INFEASIBLE, SOLVED
 
@@ -125,9 +126,25 @@ def solver(request):
 # ---------------------------------------------------------------------------------------------
 
 
+def takes(solver, H):
+    """Whether the backend takes this Hessian (a definite-only one refuses a singular H)."""
+    return not (registry.info(solver).definite and np.linalg.eigvalsh(H).min() <= 0.0)
+
+
+def taken(solver, i=1):
+    """``FAMILY[i]``, or for a definite-only backend the first family member of its size it
+    takes."""
+    nz = FAMILY[i][0].shape[0]
+    return next(p for p in [FAMILY[i], *FAMILY] if takes(solver, p[0]) and p[0].shape[0] == nz)
+
+
 def test_random_problems_agree_with_exact_reference(solver):
     checked = 0
     for (H, q, G, h, lb, ub), z_ref in zip(FAMILY, REFERENCE, strict=True):
+        if not takes(solver, H):
+            with pytest.raises(ValueError, match="needs a positive definite Hessian"):
+                make(solver, H, G.shape[0])
+            continue
         sol = make(solver, H, G.shape[0]).solve(q, G, h, lb, ub)
         if z_ref is None:
             assert sol.status == "infeasible"
@@ -136,13 +153,15 @@ def test_random_problems_agree_with_exact_reference(solver):
         assert rel_err(sol.z, z_ref) <= 1e-6, (solver, sol, z_ref)
         assert sol.max_violation <= 1e-7
         checked += 1
-    assert checked >= 25
+    assert checked >= (15 if registry.info(solver).definite else 25)
 
 
 @pytest.mark.parametrize("nz, nc, slack", [(1, 2, 0), (2, 4, 0), (3, 4, 1)])
 def test_persistent_backend_sequence_never_stale(solver, nz, nc, slack):
     rng = np.random.default_rng(10 + nz)
     H = random_qp(rng, nz, nc, slack=slack)[0]
+    if not takes(solver, H):
+        pytest.skip(f"{solver} needs a positive definite Hessian (slack columns here)")
     b = make(solver, H, nc)
     prev = None
     for k in range(16):
@@ -191,7 +210,7 @@ def test_weakly_active_row_is_exact(solver):
 
 
 def test_returned_z_is_a_private_copy(solver):
-    H, q, G, h, lb, ub = FAMILY[1]
+    H, q, G, h, lb, ub = taken(solver)
     b = make(solver, H, G.shape[0])
     first = b.solve(q, G, h, lb, ub)
     kept = first.z.copy()
@@ -233,8 +252,12 @@ LV_REFERENCE = [exact_least_violation(*p) for p in INFEASIBLE]
 
 
 def test_infeasible_is_certified_with_least_violating_point(solver):
+    checked = 0
     for p, (z_ref, v_ref) in zip(INFEASIBLE, LV_REFERENCE, strict=True):
         H, q, G, h, lb, ub = p
+        if not takes(solver, H):
+            continue
+        checked += 1
         sol = make(solver, H, G.shape[0]).solve(q, G, h, lb, ub)
         assert sol.status == "infeasible"
         assert sol.path == "certified"
@@ -242,6 +265,7 @@ def test_infeasible_is_certified_with_least_violating_point(solver):
         assert np.all(sol.z >= lb) and np.all(sol.z <= ub)
         assert rel_err(sol.z, z_ref) <= 1e-6, (solver, sol.z, z_ref)
         assert abs(sol.max_violation - v_ref) <= 1e-7
+    assert checked >= 1
 
 
 def test_least_violating_helper():
@@ -309,7 +333,7 @@ def test_wrong_answer_without_fallback_raises():
 
 
 def test_wrong_shapes_raise_before_the_native_call(solver):
-    H, q, G, h, lb, ub = FAMILY[1]
+    H, q, G, h, lb, ub = taken(solver)
     b = make(solver, H, G.shape[0])
     with pytest.raises(DimensionError, match=r"needs numpy arrays q \(2,\).*got q \(1,\)"):
         b.solve(q[:1], G, h, lb, ub)
@@ -326,9 +350,12 @@ class _Boom:
 
         return fail
 
+    def __call__(self, *args, **kwargs):  # a native solver that is one function
+        raise RuntimeError("boom")
+
 
 def test_backend_exception_is_chained(solver):
-    H, q, G, h, lb, ub = FAMILY[1]
+    H, q, G, h, lb, ub = taken(solver)
     b = make(solver, H, G.shape[0])
     b.solve(q, G, h, lb, ub)
     for attr in ("native", "_fast", "_qpsolvers"):
@@ -383,7 +410,7 @@ def test_bad_problem_raises_clear_errors(H, nc, exc, match):
 def test_bad_options_raise_at_make(solver):
     with pytest.raises(ValueError, match="options must be a mapping"):
         make(solver, np.eye(2), 1, options=[("x", 1)])
-    if solver in ("daqp", "osqp", "clarabel", "proxqp", "piqp"):
+    if solver in ("daqp", "osqp", "clarabel", "proxqp", "piqp", "goldfarb_idnani"):
         match = r"unknown option\(s\) \['no_such_option'\].*Valid options"
     else:
         match = r"failed on a trivial QP with options \{'no_such_option': 1\}"
@@ -401,7 +428,9 @@ def test_options_merge_over_defaults():
 
 def test_available_lists_native_first():
     names = available()
-    natives = [n for n in names if n in ("daqp", "osqp", "clarabel", "proxqp", "piqp")]
+    natives = [
+        n for n in names if n in ("goldfarb_idnani", "daqp", "osqp", "clarabel", "proxqp", "piqp")
+    ]
     assert names[: len(natives)] == natives
     assert "clarabel" in names  # a hard dependency
     for n in natives:

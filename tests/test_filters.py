@@ -21,7 +21,14 @@ import numpy as np
 import pytest
 import qpsolvers
 import sympy as sp
-from conftest import BOLT, is_tested_backend, make_bolt_plant, qp_enumerate, require_tested_backend
+from conftest import (
+    BOLT,
+    is_tested_backend,
+    make_bolt_plant,
+    qp_enumerate,
+    require_slack,
+    require_tested_backend,
+)
 
 import cbfkit
 from cbfkit import Status
@@ -456,6 +463,7 @@ def test_void_violated_row_is_infeasible(solver_1d):
 def solver_slack(request) -> str:
     """Solvers for the m = 1 slack tests (auto = interval)."""
     _require(request.param)
+    require_slack(request.param)
     return request.param
 
 
@@ -518,6 +526,7 @@ def test_small_penalty_relaxes_with_slack_equal_to_violation(solver_slack, m):
 
 
 def test_slack_makes_an_infeasible_state_feasible(solver):
+    require_slack(solver)
     hard = rows_filter(2, 3, solver=solver, input_bounds=BOUNDS_INF2, weight=P2)
     soft = rows_filter(2, 3, solver=solver, input_bounds=BOUNDS_INF2, weight=P2, slack=10.0)
     k = np.array([0.5, -0.25])

@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 import pytest
 import sympy as sp
-from conftest import is_tested_backend
+from conftest import is_tested_backend, require_slack
 from qp_cases import (
     OK,
     alarm,
@@ -212,6 +212,7 @@ _SLACK4 = make_case(
 def test_item4_slack_answer_is_exact_and_repeatable(solver):
     """With slack, the answer is the exact l1 optimum (not O(1) off), and a second solve of the
     same state gives the same answer (daqp did not)."""
+    require_slack(solver)
     ref = reference(_SLACK4)
     assert ref.feasible and ref.sigma.max() > 0
     flt = _SLACK4.filter(solver)

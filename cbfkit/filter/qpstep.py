@@ -9,6 +9,13 @@ them in one call; the backend and the
 certificate follow in :meth:`cbfkit.qp.pipeline.QPSolver.solve_filled`. It is the same
 arithmetic as the general step (the same tape and the same fill), in fewer calls, because a
 step of a small QP costs about as much in calls as in arithmetic.
+
+When the backend is compiled too (cbfkit's dual active-set solver,
+:mod:`cbfkit.qp.backends.goldfarb_idnani`), :func:`solve_step` goes on in the same call: the
+backend's solve and the whole verification of a FILTERED step
+(:func:`cbfkit.qp.kernels.certify_step`). A step it cannot certify is handed, filled, to the
+pipeline's chain (which solves it again and decides), so the one-call path only ever returns
+what the chain would have returned first.
 """
 
 from __future__ import annotations
@@ -17,14 +24,29 @@ import numba
 import numpy as np
 
 from ..qp import kernels
-from ..qp.canonical import H_CAP, Canonical
+from ..qp.backends.goldfarb_idnani import GoldfarbIdnaniBackend, gi_solve, workspace
+from ..qp.canonical import H_CAP
+from ..qp.pipeline import QPSolver
+from ..qp.verify import ROUND_RTOL
 from ..tape import run
 from .rows import CompiledRows
 
-__all__ = ["FILLED", "FILLED_CAPPED", "NOMINAL", "OTHER", "PlainStep", "prestep"]
+__all__ = [
+    "CERTIFIED",
+    "FILLED",
+    "FILLED_CAPPED",
+    "NOMINAL",
+    "OTHER",
+    "PlainStep",
+    "prestep",
+    "solve_step",
+]
 
 #: Outcomes of :func:`prestep` (FILLED_CAPPED: filled, with a row capped, ``Canonical.capped``).
 OTHER, NOMINAL, FILLED, FILLED_CAPPED = -1, 0, 1, 3
+#: :func:`solve_step` returns ``CERTIFIED + count`` for a certified answer with ``count``
+#: active constraints.
+CERTIFIED = 4
 
 
 @numba.njit(cache=True, nogil=True)
@@ -96,17 +118,111 @@ def prestep(
     return OTHER if flags & 1 else 1 + flags
 
 
+@numba.njit(cache=True, nogil=True)
+def solve_step(
+    ops: np.ndarray,
+    regs: np.ndarray,
+    x: np.ndarray,
+    x_regs: np.ndarray,
+    out_regs: np.ndarray,
+    out_idx: np.ndarray,
+    flat: np.ndarray,
+    check: np.ndarray,
+    lay: np.ndarray,
+    k_in: np.ndarray,
+    w: np.ndarray,
+    margin: np.ndarray,
+    c_out: np.ndarray,
+    cf: np.ndarray,
+    dims: np.ndarray,
+    cap: float,
+    work: np.ndarray,
+    wo: np.ndarray,
+    J0: np.ndarray,
+    gfs: np.ndarray,
+    giw: np.ndarray,
+    kc: np.ndarray,
+    E: np.ndarray,
+    v: np.ndarray,
+    act: np.ndarray,
+) -> int:
+    """:func:`prestep`, then the dual active-set solve and :func:`~cbfkit.qp.kernels.
+    certify_step` (module docstring).
+
+    ``wo`` holds the offsets in ``work`` of ``q, G, ub, h, lb, kb, cs, scalars``, then the
+    iteration limit, then a slot for the iterations; ``gfs`` and ``giw`` are the solver's
+    scratch (:func:`~cbfkit.qp.backends.goldfarb_idnani.workspace`) followed by ``z`` (nz) and
+    the rows' multipliers (nr); ``kc`` the certificate's constants; ``v`` and ``act`` receive the
+    certified answer.
+
+    Returns:
+        :func:`prestep`'s outcome when it is not FILLED, FILLED / FILLED_CAPPED when the answer
+        was not certified here, else :data:`CERTIFIED` plus the number of active constraints.
+    """
+    code = prestep(
+        ops,
+        regs,
+        x,
+        x_regs,
+        out_regs,
+        out_idx,
+        flat,
+        check,
+        lay,
+        k_in,
+        w,
+        margin,
+        c_out,
+        cf,
+        dims,
+        cap,
+        work,
+    )
+    if code <= 0:
+        return code
+    m, nr, na = dims[0], dims[1], dims[2]
+    nz = m + na
+    q = work[wo[0] : wo[0] + nz]
+    G = work[wo[1] : wo[1] + nr * nz].reshape((nr, nz))
+    ub = work[wo[2] : wo[2] + nz]
+    h = work[wo[3] : wo[3] + nr]
+    lb = work[wo[4] : wo[4] + nz]
+    kb = work[wo[5] : wo[5] + m]
+    cs = work[wo[6] : wo[6] + na]
+    scalars = work[wo[7] : wo[7] + 2]
+    top = gfs.shape[0] - nz - nr
+    z = gfs[top : top + nz]
+    y = gfs[top + nz :]
+    it = gi_solve(J0, q, G, h, lb, ub, wo[8], z, y, gfs[:top], giw)
+    if it < 0:
+        return code
+    wo[9] = it
+    k = flat[lay[0] : lay[0] + m] if k_in.shape[0] == 0 else k_in
+    A = flat[lay[2] : lay[2] + nr * m].reshape((nr, m))
+    Dinv = cf[3 * m : 4 * m]  # kernels.CANON_CONST: lb, ub, D, Dinv lead
+    whiten = cf[cf.shape[0] - 1] != 0.0
+    count = kernels.certify_step(
+        z, kb, cs, Dinv, scalars, whiten, k, A, c_out, kc, dims, E, ROUND_RTOL, v, act
+    )
+    return code if count < 0 else CERTIFIED + count
+
+
 class PlainStep:
-    """:func:`prestep` bound to one filter's rows and canonical form.
+    """:func:`prestep` (or :func:`solve_step`) bound to one filter's rows and QP solver.
 
     Attributes:
         c: The rows' offsets of the last step (``c + Le w - margin``), shape (nb,).
-        NOMINAL, FILLED, FILLED_CAPPED, OTHER: The outcomes (the module's constants).
+        solves: Whether a call also solves and certifies (the backend is compiled).
+        v, iterations: The certified answer ``(u, a)`` and the solver's iterations, after a
+            call that returned :data:`CERTIFIED` or more (``v`` is overwritten by the next call).
+        NOMINAL, FILLED, FILLED_CAPPED, OTHER, CERTIFIED: The outcomes (the module's constants).
     """
 
     NOMINAL, FILLED, FILLED_CAPPED, OTHER = NOMINAL, FILLED, FILLED_CAPPED, OTHER
+    CERTIFIED = CERTIFIED
 
-    def __init__(self, rows: CompiledRows, canon: Canonical) -> None:
+    def __init__(self, rows: CompiledRows, solver: QPSolver) -> None:
+        canon = solver.canon
         if rows.tape is None or canon.nr != rows.nb:
             raise ValueError("a compiled step needs the rows' tape and no CLF rows")
         self._rows, self._canon = rows, canon
@@ -115,32 +231,84 @@ class PlainStep:
             dtype=np.int64,
         )
         self.c = np.zeros(rows.nb)
+        backend = solver.backend
+        self.solves = False
+        if isinstance(backend, GoldfarbIdnaniBackend):
+            self.solves = True
+            m, nr, na = canon.m, canon.nr, canon.na
+            at = kernels.offsets(kernels.CANON_WORK, m, nr, na)
+            names = ("q", "G", "ub", "h", "lb", "kb", "cs", "scalars")
+            self._wo = np.array([at[f] for f in names] + [backend.max_iter, 0], dtype=np.int64)
+            self._J0 = backend.J0
+            fs, self._giw = workspace(canon.nz, nr)
+            self._gfs = np.concatenate([fs, np.zeros(canon.nz + nr)])
+            self._kc = solver.kkt._kc
+            self._E = solver._E
+            self.v = np.empty(canon.nz)
+            self._act = np.zeros(nr + m, dtype=np.int64)
+
+    @property
+    def iterations(self) -> int:
+        return int(self._wo[9])
+
+    def active(self, code: int) -> tuple[int, ...]:
+        """The certified answer's active constraints (encoded as in ``QPResult.active``)."""
+        return tuple(self._act[: code - CERTIFIED].tolist())
 
     def __call__(self, x: np.ndarray, k: np.ndarray, w: np.ndarray, margin: np.ndarray) -> int:
-        """:func:`prestep` at the state ``x`` (float64, shape (n,)); ``k``, ``w`` and
-        ``margin`` float64 arrays, empty when absent. The canonical form's flags are set when
-        it was filled."""
+        """One step at the state ``x`` (float64, shape (n,)); ``k``, ``w`` and ``margin``
+        float64 arrays, empty when absent. The canonical form's flags are set when it was
+        filled."""
         r, cn = self._rows, self._canon
-        code: int = prestep(
-            r.tape.ops,  # type: ignore[union-attr]
-            r._regs,
-            x,
-            r._x_regs,
-            r._out_regs,
-            r._var_idx,
-            r.flat,
-            r._check,
-            self._lay,
-            k,
-            w,
-            margin,
-            self.c,
-            cn._cf,
-            cn._dims,
-            H_CAP,
-            cn._work,
-        )
+        if self.solves:
+            code: int = solve_step(
+                r.tape.ops,  # type: ignore[union-attr]
+                r._regs,
+                x,
+                r._x_regs,
+                r._out_regs,
+                r._var_idx,
+                r.flat,
+                r._check,
+                self._lay,
+                k,
+                w,
+                margin,
+                self.c,
+                cn._cf,
+                cn._dims,
+                H_CAP,
+                cn._work,
+                self._wo,
+                self._J0,
+                self._gfs,
+                self._giw,
+                self._kc,
+                self._E,
+                self.v,
+                self._act,
+            )
+        else:
+            code = prestep(
+                r.tape.ops,  # type: ignore[union-attr]
+                r._regs,
+                x,
+                r._x_regs,
+                r._out_regs,
+                r._var_idx,
+                r.flat,
+                r._check,
+                self._lay,
+                k,
+                w,
+                margin,
+                self.c,
+                cn._cf,
+                cn._dims,
+                H_CAP,
+                cn._work,
+            )
         if code > 0:
             cn.any_void_bad = False
-            cn.capped = code == FILLED_CAPPED
+            cn.capped = code == FILLED_CAPPED or (code >= CERTIFIED and bool(cn.scalars[1] != 0.0))
         return code

@@ -185,7 +185,7 @@ class SafetyFilter:
             from ..qp.kernels import all_finite
             from . import qpstep
 
-            self._plain = qpstep.PlainStep(self._rows, self._solver.canon)
+            self._plain = qpstep.PlainStep(self._rows, self._solver)
             self._all_finite = all_finite
         self._cse = cse  # the fused observed step (fastpath.observed_step) compiles alike
         self._fused = (
@@ -360,6 +360,7 @@ class SafetyFilter:
             else:
                 kin = np.array(self._nominal(xs, None, t, u_nominal))
             wv = self._runtime_w(xs, t, w)
+            t0 = time.perf_counter()
             code = self._plain(
                 x if type(x) is np.ndarray and x.dtype is _F64 else np.array(xs),
                 kin,
@@ -368,6 +369,14 @@ class SafetyFilter:
             )
             if code == self._plain.NOMINAL:
                 return (rows.k.tolist() if own_k else kin.tolist()), None
+            if code >= self._plain.CERTIFIED:  # solved and certified in the same call
+                kv = rows.k.copy() if own_k else kin
+                return kv.tolist(), self._solver.certified(  # type: ignore[union-attr]
+                    self._plain.v,
+                    self._plain.active(code),
+                    self._plain.iterations,
+                    time.perf_counter() - t0,
+                )
             if code != self._plain.OTHER:
                 kv = rows.k.copy() if own_k else kin
                 return kv.tolist(), self._qp(xs, kv, rows.A, self._plain.c, filled=True)

@@ -36,13 +36,16 @@ __all__ = [
     "KKT_CONST",
     "NONFINITE",
     "NOT_CLEAN",
+    "NOT_HELD",
     "all_finite",
     "certify_canonical",
     "certify_fast",
+    "certify_step",
     "fill",
     "offsets",
     "original",
     "pack",
+    "rows_hold",
     "views",
 ]
 
@@ -96,8 +99,9 @@ KKT_CONST: dict[str, Sizes] = {
     "tols": lambda m, nr, na: 3,  # ACTIVE_RTOL, FEAS_RTOL, DUAL_RTOL
 }
 
-#: Failure codes of :func:`certify_fast` (a certified answer returns its count, >= 0).
-NONFINITE, NOT_CLEAN = -1, -2
+#: Failure codes of :func:`certify_fast` (a certified answer returns its count, >= 0), and of
+#: :func:`certify_step` (NOT_HELD: certified, but a row misses zero by more than rounding).
+NONFINITE, NOT_CLEAN, NOT_HELD = -1, -2, -3
 
 
 def pack(
@@ -705,3 +709,51 @@ def certify_canonical(
     if not original(z, kb, cs, Dinv, scalars, whiten, v0):
         return NONFINITE
     return certify_fast(k, A, c, v0, kc, dims, v, act)
+
+
+@_jit
+def rows_hold(A: np.ndarray, E: np.ndarray, c: np.ndarray, v: np.ndarray, rtol: float) -> bool:
+    """Whether every row ``A_i u + E_i a + c_i`` (``v = (u, a)``) is ``>= -rtol`` times its
+    own terms ``|c_i| + sum_j |M_ij v_j|``."""
+    nr, m = A.shape
+    na = E.shape[1]
+    for i in range(nr):
+        r = c[i]
+        sc = abs(c[i])
+        for j in range(m):
+            t = A[i, j] * v[j]
+            r += t
+            sc += abs(t)
+        for j in range(na):
+            t = E[i, j] * v[m + j]
+            r += t
+            sc += abs(t)
+        if r < -rtol * sc:
+            return False
+    return True
+
+
+@_jit
+def certify_step(
+    z: np.ndarray,
+    kb: np.ndarray,
+    cs: np.ndarray,
+    Dinv: np.ndarray,
+    scalars: np.ndarray,
+    whiten: bool,
+    k: np.ndarray,
+    A: np.ndarray,
+    c: np.ndarray,
+    kc: np.ndarray,
+    dims: np.ndarray,
+    E: np.ndarray,
+    round_rtol: float,
+    v: np.ndarray,
+    act: np.ndarray,
+) -> int:
+    """:func:`certify_canonical`, then every row checked to ``round_rtol`` of its terms at the
+    certified optimum (:func:`rows_hold`): the whole verification of a FILTERED step."""
+    count = certify_canonical(z, kb, cs, Dinv, scalars, whiten, k, A, c, kc, dims, v, act)
+    if count >= 0 and not rows_hold(A, E, c, v, round_rtol):
+        return NOT_HELD
+    return count

@@ -444,6 +444,16 @@ class QPSolver:
 
     # --- results -----------------------------------------------------------------------------
 
+    def certified(
+        self, v: np.ndarray, active: tuple[int, ...], iterations: int, seconds: float
+    ) -> QPResult:
+        """The FILTERED result of an answer ``v = (u, a)`` certified by the caller's compiled
+        step (:func:`cbfkit.filter.qpstep.solve_step`: the same verification as this chain's
+        first link) in ``seconds`` [s]; ``v`` is copied."""
+        res = self._result(Certified(v.copy(), active, 0), Status.FILTERED, iterations, 0.0)
+        res.solve_time = seconds
+        return res
+
     def _result(
         self, cert: Certified, status: Status, iters: int, t0: float, reason: str = ""
     ) -> QPResult:

@@ -49,6 +49,8 @@ class SolverInfo:
         auto_rank: Preference of ``solver="auto"`` among the QP backends (lower first; fastest
             accurate first, from the measurements in ``benchmarks/README.md``); None: never
             chosen by ``auto``.
+        definite: Whether the solver needs a positive definite Hessian (no l1 slack or other
+            linear-cost column); ``auto`` then skips it for the filters that have one.
     """
 
     name: str
@@ -59,6 +61,7 @@ class SolverInfo:
     imports: str = ""
     time_limit: str = ""
     auto_rank: int | None = None
+    definite: bool = False
 
 
 def _pip(extra: str) -> str:
@@ -68,6 +71,16 @@ def _pip(extra: str) -> str:
 _INFOS: tuple[SolverInfo, ...] = (
     SolverInfo("closed_form", "exact", "one barrier row, no input bounds, any number of inputs"),
     SolverInfo("interval", "exact", "one input, any number of rows and bounds"),
+    SolverInfo(
+        "goldfarb_idnani",
+        "native",
+        "a positive definite Hessian: no l1 slack or other linear-cost column",
+        install="pip install numba (a dependency of cbfkit: reinstall cbfkit)",
+        module="cbfkit.qp.backends.goldfarb_idnani:GoldfarbIdnaniBackend",
+        imports="numba",
+        auto_rank=-1,
+        definite=True,
+    ),
     SolverInfo(
         "daqp",
         "native",
@@ -222,12 +235,16 @@ def not_found(name: object) -> SolverNotFound:
     return SolverNotFound(f"{what}. Installed solvers: {have}. {fix}.")
 
 
-def resolve(name: object, m: int, nb: int, has_bounds: bool, aux: bool) -> SolverInfo:
+def resolve(
+    name: object, m: int, nb: int, has_bounds: bool, aux: bool, singular: bool = False
+) -> SolverInfo:
     """The solver a filter uses: ``auto`` resolved, the name checked against the filter.
 
     ``"auto"`` picks ``interval`` for one input, ``closed_form`` for one barrier without bounds,
-    else the first installed backend of :data:`AUTO_ORDER`. The exact forms apply only where
-    their closed form exists; they take the l1 slack but no other auxiliary column.
+    else the first installed backend of :data:`AUTO_ORDER` that applies. The exact forms apply
+    only where their closed form exists; they take the l1 slack but no other auxiliary column.
+    A backend that needs a positive definite Hessian (:attr:`SolverInfo.definite`) does not
+    apply to a QP with linear-cost columns.
 
     Args:
         name: The requested name.
@@ -235,6 +252,8 @@ def resolve(name: object, m: int, nb: int, has_bounds: bool, aux: bool) -> Solve
         nb: Number of barrier rows.
         has_bounds: Whether any input bound is finite.
         aux: Whether the QP has auxiliary columns other than l1 slacks.
+        singular: Whether the QP's Hessian is singular (an l1 slack or another column with a
+            linear cost only).
 
     Raises:
         SolverNotFound: unknown or uninstalled name, or an exact form that does not apply (the
@@ -251,8 +270,15 @@ def resolve(name: object, m: int, nb: int, has_bounds: bool, aux: bool) -> Solve
             have = available()
             if not have:
                 raise not_found("auto")
-            name = next((s for s in AUTO_ORDER if s in have), have[0])
+            fits = [s for s in AUTO_ORDER if s in have and not (singular and _BY_NAME[s].definite)]
+            name = fits[0] if fits else have[0]
     entry = info(name)
+    if entry.definite and singular:
+        raise SolverNotFound(
+            f"solver {name!r} needs a positive definite Hessian; this filter's QP has l1 slack "
+            "or linear-cost columns, whose Hessian entries are 0. Fix: use another QP backend "
+            "such as 'daqp', or solver='auto'."
+        )
     if entry.kind == "exact":
         if aux:
             raise SolverNotFound(

@@ -10,6 +10,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 from . import registry
 from .forms import ClosedFormSolver, IntervalSolver
 from .pipeline import QPSolver
@@ -38,7 +40,8 @@ def make_solver(
         SolverNotFound: unknown or uninstalled name, or an exact form that does not apply.
     """
     aux = bool(layout.na - layout.slack_cols.size)
-    entry = registry.resolve(name, layout.m, layout.nr, layout.has_bounds, aux)
+    singular = bool(np.any(layout.weight <= 0.0))
+    entry = registry.resolve(name, layout.m, layout.nr, layout.has_bounds, aux, singular)
     if entry.name == "interval":
         return IntervalSolver(layout)
     if entry.name == "closed_form":

@@ -31,7 +31,7 @@ units cannot loosen the test of another row.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -68,38 +68,13 @@ def row_scale(M: np.ndarray, c: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.abs(c) + np.abs(M) @ np.abs(v)
 
 
-def _rows_hold(A: np.ndarray, E: np.ndarray, c: np.ndarray, v: np.ndarray, rtol: float) -> bool:
-    nr, m = A.shape
-    na = E.shape[1]
-    for i in range(nr):
-        r = c[i]
-        sc = abs(c[i])
-        for j in range(m):
-            t = A[i, j] * v[j]
-            r += t
-            sc += abs(t)
-        for j in range(na):
-            t = E[i, j] * v[m + j]
-            r += t
-            sc += abs(t)
-        if r < -rtol * sc:
-            return False
-    return True
-
-
-_compiled: dict[str, Any] = {}
-
-
 def rows_hold(A: np.ndarray, E: np.ndarray, c: np.ndarray, v: np.ndarray, rtol: float) -> bool:
     """Whether every row ``A_i u + E_i a + c_i`` (``v = (u, a)``) is ``>= -rtol`` times its
-    own terms ``|c_i| + sum_j |M_ij v_j|`` (compiled on first use: numba is imported with the
-    first QP filter, not with cbfkit)."""
-    f = _compiled.get("rows_hold")
-    if f is None:
-        import numba
+    own terms (:func:`cbfkit.qp.kernels.rows_hold`; numba is imported with the first QP
+    filter, not with cbfkit)."""
+    from . import kernels
 
-        f = _compiled["rows_hold"] = numba.njit(cache=True, nogil=True)(_rows_hold)
-    return bool(f(A, E, c, v, rtol))
+    return bool(kernels.rows_hold(A, E, c, v, rtol))
 
 
 @dataclass(slots=True, eq=False)

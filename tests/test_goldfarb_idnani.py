@@ -1,0 +1,171 @@
+"""cbfkit's compiled dual active-set backend and the one-call filter step built on it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import qp_enumerate
+from qp_cases import rows_filter, rows_state
+
+import cbfkit
+from cbfkit.errors import SolverNotFound
+from cbfkit.qp import registry
+from cbfkit.qp.backends import make
+from cbfkit.qp.backends.base import CLAIMS_INFEASIBLE, FAILED, LIMIT, SOLVED
+from cbfkit.qp.backends.goldfarb_idnani import (
+    GI_INFEASIBLE,
+    GI_LIMIT,
+    GI_NONFINITE,
+    gi_solve,
+    workspace,
+)
+
+
+def _as_rows(G, h, lb, ub):
+    """The bounds as rows, for the enumeration reference."""
+    n = G.shape[1]
+    rows, rhs = [G], [h]
+    for j in range(n):
+        e = np.zeros(n)
+        e[j] = 1.0
+        if np.isfinite(ub[j]):
+            rows.append(e[None])
+            rhs.append([ub[j]])
+        if np.isfinite(lb[j]):
+            rows.append(-e[None])
+            rhs.append([-lb[j]])
+    return np.vstack(rows), np.concatenate(rhs)
+
+
+def _solve(H, q, G, h, lb, ub, max_iter=1000):
+    J0 = np.ascontiguousarray(np.linalg.inv(np.linalg.cholesky(H)).T)
+    fs, iw = workspace(H.shape[0], G.shape[0])
+    x, y = np.empty(H.shape[0]), np.empty(G.shape[0])
+    code = gi_solve(J0, q, G, h, lb, ub, max_iter, x, y, fs, iw)
+    return code, x, y
+
+
+def _random_qp(rng, k):
+    n = int(rng.integers(1, 5))
+    nr = int(rng.integers(1, 8))
+    B = rng.normal(size=(n, n))
+    H = B @ B.T + 0.2 * np.eye(n) if k % 2 else 2.0 * np.eye(n)
+    q = 3.0 * rng.normal(size=n)
+    G = rng.normal(size=(nr, n))
+    G /= np.linalg.norm(G, axis=1)[:, None]
+    if nr > 1 and k % 5 == 0:
+        G[1] = G[0]  # duplicated row
+    if nr > 1 and k % 7 == 0:
+        G[1] = -G[0]  # opposed rows
+    h = 0.3 * rng.normal(size=nr) + 0.3
+    lb = np.where(rng.random(n) < 0.5, -2.0 * rng.random(n), -np.inf)
+    ub = np.where(rng.random(n) < 0.5, 2.0 * rng.random(n), np.inf)
+    if k % 11 == 0:
+        lb[0] = ub[0] = 0.3  # a fixed variable: both bounds active
+    return H, q, G, h, lb, ub
+
+
+def test_kernel_matches_active_set_enumeration():
+    rng = np.random.default_rng(7)
+    solved = infeasible = 0
+    for k in range(400):
+        H, q, G, h, lb, ub = _random_qp(rng, k)
+        code, x, y = _solve(H, q, G, h, lb, ub)
+        ref = qp_enumerate(H, q, *_as_rows(G, h, lb, ub))
+        if ref is None:
+            assert code == GI_INFEASIBLE, (k, code)
+            infeasible += 1
+            continue
+        z_ref, _ = ref
+        assert code >= 0, (k, code)
+        assert np.abs(x - z_ref).max() <= 1e-9 * (1.0 + np.abs(z_ref).max()), k
+        # the rows' multipliers satisfy stationarity with the bounds' (from the residual)
+        assert np.all(y >= 0.0)
+        assert np.all(y[G @ x - h < -1e-9] == 0.0)
+        solved += 1
+    assert solved >= 200 and infeasible >= 20
+
+
+def test_kernel_reports_limit_and_nonfinite_data():
+    H = 2.0 * np.eye(2)
+    q = np.array([-4.0, -4.0])
+    G = np.array([[1.0, 0.0], [0.0, 1.0]])
+    h = np.array([0.5, 0.5])
+    lb, ub = np.full(2, -np.inf), np.full(2, np.inf)
+    assert _solve(H, q, G, h, lb, ub)[0] == 2  # two rows become active, one iteration each
+    assert _solve(H, q, G, h, lb, ub, max_iter=1)[0] == GI_LIMIT
+    assert _solve(H, q, G, np.array([0.5, np.nan]), lb, ub)[0] == GI_NONFINITE
+    assert _solve(H, np.array([np.inf, 0.0]), G, h, lb, ub)[0] == GI_NONFINITE
+
+
+def test_backend_outcomes_and_options():
+    H = 2.0 * np.eye(2)
+    G = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    lb, ub = np.full(2, -np.inf), np.full(2, np.inf)
+    b = make("goldfarb_idnani", H, 2)
+    # z1 <= -1 and z1 >= -2 from the unconstrained minimum 0: row 0 active, 2 z1 + y0 = 0
+    z, y, outcome, _raw, it, _dt = b.attempt(np.zeros(2), G, np.array([-1.0, 2.0]), lb, ub)
+    assert outcome == SOLVED and it == 1 and np.allclose(z, [-1.0, 0.0])
+    assert np.allclose(y, [2.0, 0.0])
+    # z1 <= -1 and z1 >= 1: no point
+    att = b.attempt(np.zeros(2), G, np.array([-1.0, -1.0]), lb, ub)
+    assert att[2] == CLAIMS_INFEASIBLE and att[3] == "infeasible (no step)"
+    sol = b.solve(np.zeros(2), G, np.array([-1.0, -1.0]), lb, ub)
+    assert sol.status == "infeasible"  # certified by the least violation, like any backend
+    limited = make("goldfarb_idnani", H, 2, {"max_iter": 1})
+    q = np.array([-4.0, -4.0])
+    G2 = np.eye(2)
+    assert limited.attempt(q, G2, np.array([0.5, 0.5]), lb, ub)[2] == LIMIT
+    assert b.attempt(q, G2, np.array([0.5, np.nan]), lb, ub)[2] == FAILED
+    with pytest.raises(ValueError, match=r"max_iter = -1\. It is a non-negative integer"):
+        make("goldfarb_idnani", H, 2, {"max_iter": -1})
+    with pytest.raises(ValueError, match=r"needs a positive definite Hessian.*'daqp'"):
+        make("goldfarb_idnani", np.diag([2.0, 0.0]), 2)
+
+
+def test_auto_picks_it_without_slack_and_another_backend_with_slack():
+    bounds = (np.full(2, -2.0), np.full(2, 2.0))
+    assert rows_filter(2, 3, solver="auto", input_bounds=bounds).solver == "goldfarb_idnani"
+    soft = rows_filter(2, 3, solver="auto", input_bounds=bounds, slack=10.0)
+    assert soft.solver == registry.AUTO_ORDER[1] and not registry.info(soft.solver).definite
+    with pytest.raises(SolverNotFound, match=r"needs a positive definite Hessian.*l1 slack"):
+        rows_filter(2, 3, solver="goldfarb_idnani", input_bounds=bounds, slack=10.0)
+
+
+def test_one_call_step_equals_the_pipeline_chain():
+    """The compiled step (rows, fill, solve, certificate in one call) returns what the chain
+    of :class:`cbfkit.qp.pipeline.QPSolver` returns, state by state, and is the path taken."""
+    bounds = (np.full(3, -1.0), np.full(3, 1.5))
+    P = np.diag([1.0, 4.0, 0.25])
+    kw = {"input_bounds": bounds, "weight": P, "on_infeasible": "status"}
+    one = rows_filter(3, 5, solver="goldfarb_idnani", **kw)
+    chain = rows_filter(3, 5, solver="goldfarb_idnani", **kw)
+    assert one._plain.solves
+    chain._plain.solves = False  # prestep only: the chain solves and certifies
+    rng = np.random.default_rng(3)
+    seen = {s: 0 for s in cbfkit.Status}
+    for _ in range(300):
+        A = rng.normal(size=(5, 3))
+        c = rng.normal(size=5) + 1.5
+        k = rng.normal(size=3)
+        x = rows_state(A, c, k)
+        r1 = one.solve(x)
+        r2 = chain.solve(x) if r1.status.ok else None
+        seen[r1.status] += 1
+        if r2 is None:
+            continue
+        assert r1.status == r2.status
+        np.testing.assert_array_equal(r1.u, r2.u)
+        assert r1.active == r2.active
+        if r1.status is cbfkit.Status.FILTERED:
+            assert r1.iterations >= 1
+            assert (A @ r1.u + c).min() >= -1e-9 * (np.abs(c) + np.abs(A) @ np.abs(r1.u)).max()
+    assert seen[cbfkit.Status.FILTERED] >= 100 and seen[cbfkit.Status.NOMINAL] >= 5
+    # a u_nominal override and a margin take the same one-call path
+    A, c, k = rng.normal(size=(5, 3)), np.abs(rng.normal(size=5)), np.zeros(3)
+    x = rows_state(A, c, k)
+    kn = np.array([3.0, -3.0, 0.5])
+    mg = np.full(5, 0.1)
+    r1, r2 = one.solve(x, kn, margin=mg), chain.solve(x, kn, margin=mg)
+    np.testing.assert_array_equal(r1.u, r2.u)
+    assert r1.status == r2.status
