@@ -20,6 +20,8 @@ what the chain would have returned first.
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -82,11 +84,17 @@ def prestep(
         step), or :data:`OTHER` (a row not finite, or a void row violated: the general step
         decides and says why).
     """
+    for j in range(x.shape[0]):
+        if not math.isfinite(x[j]):
+            return OTHER
     low = run(ops, regs, x, x_regs, out_regs, out_idx, flat, check)
     if low != low:
         return OTHER
     m, nr, q = dims[0], dims[1], lay[4]
     k = flat[lay[0] : lay[0] + m] if k_in.shape[0] == 0 else k_in
+    for j in range(m):
+        if not math.isfinite(k[j]):
+            return OTHER
     c = flat[lay[1] : lay[1] + nr]
     A = flat[lay[2] : lay[2] + nr * m].reshape((nr, m))
     Le = flat[lay[3] : lay[3] + nr * q].reshape((nr, q))
@@ -118,47 +126,86 @@ def prestep(
     return OTHER if flags & 1 else 1 + flags
 
 
+#: The integer fields of :func:`solve_step`'s packed ``ip``, in order (``wo``: the offsets in
+#: ``work`` of ``q, G, ub, h, lb, kb, cs, scalars``, the iteration limit, the iterations, and
+#: where ``z`` starts in ``gfs``; ``cins``: the certificate's integer scratch).
+INT_FIELDS = (
+    "ops",
+    "x_regs",
+    "out_regs",
+    "out_idx",
+    "check",
+    "lay",
+    "dims",
+    "wo",
+    "giw",
+    "act",
+    "cins",
+)
+#: The float fields of its packed ``fp``, in order (``cap``: one entry).
+FLOAT_FIELDS = ("cf", "J0", "kc", "E", "cap")
+
+
+def pack_fields(arrays: list[np.ndarray], dtype: type) -> tuple[np.ndarray, list[slice]]:
+    """``[start_0, end_0, start_1, ...]`` then the arrays (raveled), as one array; and each
+    field's slice in it (for the caller's views)."""
+    head = 2 * len(arrays)
+    sizes = [a.size for a in arrays]
+    starts = np.cumsum([head, *sizes[:-1]])
+    out = np.empty(head + sum(sizes), dtype=dtype)
+    sl = []
+    for f, (a, st) in enumerate(zip(arrays, starts, strict=True)):
+        out[2 * f], out[2 * f + 1] = st, st + a.size
+        out[st : st + a.size] = a.ravel()
+        sl.append(slice(int(st), int(st + a.size)))
+    return out, sl
+
+
 @numba.njit(cache=True, nogil=True)
 def solve_step(
-    ops: np.ndarray,
-    regs: np.ndarray,
     x: np.ndarray,
-    x_regs: np.ndarray,
-    out_regs: np.ndarray,
-    out_idx: np.ndarray,
-    flat: np.ndarray,
-    check: np.ndarray,
-    lay: np.ndarray,
     k_in: np.ndarray,
     w: np.ndarray,
     margin: np.ndarray,
+    ip: np.ndarray,
+    fp: np.ndarray,
+    regs: np.ndarray,
+    flat: np.ndarray,
     c_out: np.ndarray,
-    cf: np.ndarray,
-    dims: np.ndarray,
-    cap: float,
     work: np.ndarray,
-    wo: np.ndarray,
-    J0: np.ndarray,
     gfs: np.ndarray,
-    giw: np.ndarray,
-    kc: np.ndarray,
-    E: np.ndarray,
     v: np.ndarray,
-    act: np.ndarray,
 ) -> int:
     """:func:`prestep`, then the dual active-set solve and :func:`~cbfkit.qp.kernels.
     certify_step` (module docstring).
 
-    ``wo`` holds the offsets in ``work`` of ``q, G, ub, h, lb, kb, cs, scalars``, then the
-    iteration limit, then a slot for the iterations; ``gfs`` and ``giw`` are the solver's
-    scratch (:func:`~cbfkit.qp.backends.goldfarb_idnani.workspace`) followed by ``z`` (nz) and
-    the rows' multipliers (nr); ``kc`` the certificate's constants; ``v`` and ``act`` receive the
-    certified answer.
+    The fixed arguments come packed (:func:`pack_fields`: one argument costs more to pass
+    than this step's arithmetic): ``ip`` holds :data:`INT_FIELDS`, ``fp`` :data:`FLOAT_FIELDS`;
+    ``gfs`` is the solver's float scratch
+    (:func:`~cbfkit.qp.backends.goldfarb_idnani.workspace`), then ``z`` (nz), the rows'
+    multipliers (nr) and the certificate's float scratch (its integer one is the field ``cins``);
+    ``v`` and the field ``act`` receive the certified answer.
 
     Returns:
         :func:`prestep`'s outcome when it is not FILLED, FILLED / FILLED_CAPPED when the answer
         was not certified here, else :data:`CERTIFIED` plus the number of active constraints.
     """
+    ops = ip[ip[0] : ip[1]].reshape((-1, 4))
+    x_regs = ip[ip[2] : ip[3]]
+    out_regs = ip[ip[4] : ip[5]]
+    out_idx = ip[ip[6] : ip[7]]
+    check = ip[ip[8] : ip[9]]
+    lay = ip[ip[10] : ip[11]]
+    dims = ip[ip[12] : ip[13]]
+    wo = ip[ip[14] : ip[15]]
+    giw = ip[ip[16] : ip[17]]
+    act = ip[ip[18] : ip[19]]
+    cins = ip[ip[20] : ip[21]]
+    cf = fp[int(fp[0]) : int(fp[1])]
+    J0 = fp[int(fp[2]) : int(fp[3])]
+    kc = fp[int(fp[4]) : int(fp[5])]
+    Ef = fp[int(fp[6]) : int(fp[7])]
+    cap = fp[int(fp[8])]
     code = prestep(
         ops,
         regs,
@@ -190,10 +237,10 @@ def solve_step(
     kb = work[wo[5] : wo[5] + m]
     cs = work[wo[6] : wo[6] + na]
     scalars = work[wo[7] : wo[7] + 2]
-    top = gfs.shape[0] - nz - nr
+    top = wo[10]
     z = gfs[top : top + nz]
-    y = gfs[top + nz :]
-    it = gi_solve(J0, q, G, h, lb, ub, wo[8], z, y, gfs[:top], giw)
+    y = gfs[top + nz : top + nz + nr]
+    it = gi_solve(J0.reshape((nz, nz)), q, G, h, lb, ub, wo[8], z, y, gfs[:top], giw)
     if it < 0:
         return code
     wo[9] = it
@@ -202,7 +249,23 @@ def solve_step(
     Dinv = cf[3 * m : 4 * m]  # kernels.CANON_CONST: lb, ub, D, Dinv lead
     whiten = cf[cf.shape[0] - 1] != 0.0
     count = kernels.certify_step(
-        z, kb, cs, Dinv, scalars, whiten, k, A, c_out, kc, dims, E, ROUND_RTOL, v, act
+        z,
+        kb,
+        cs,
+        Dinv,
+        scalars,
+        whiten,
+        k,
+        A,
+        c_out,
+        kc,
+        dims,
+        Ef.reshape((nr, na)),
+        ROUND_RTOL,
+        v,
+        act,
+        gfs[top + nz + nr :],
+        cins,
     )
     return code if count < 0 else CERTIFIED + count
 
@@ -238,14 +301,32 @@ class PlainStep:
             m, nr, na = canon.m, canon.nr, canon.na
             at = kernels.offsets(kernels.CANON_WORK, m, nr, na)
             names = ("q", "G", "ub", "h", "lb", "kb", "cs", "scalars")
-            self._wo = np.array([at[f] for f in names] + [backend.max_iter, 0], dtype=np.int64)
-            self._J0 = backend.J0
-            fs, self._giw = workspace(canon.nz, nr)
-            self._gfs = np.concatenate([fs, np.zeros(canon.nz + nr)])
-            self._kc = solver.kkt._kc
-            self._E = solver._E
+            fs, giw = workspace(canon.nz, nr)
+            cfs, cins = kernels.certify_scratch(nr, canon.nz)
+            # the offsets, the iteration limit, the iterations, where z starts in gfs
+            wo = np.array([at[f] for f in names] + [backend.max_iter, 0, fs.size], dtype=np.int64)
+            ints = [
+                rows.tape.ops,  # type: ignore[union-attr]
+                rows._x_regs,
+                rows._out_regs,
+                rows._var_idx,
+                rows._check,
+                self._lay,
+                canon._dims,
+                wo,
+                giw,
+                np.zeros(nr + m, dtype=np.int64),
+                cins,
+            ]
+            ip, isl = pack_fields([np.asarray(a, dtype=np.int64) for a in ints], np.int64)
+            floats = [canon._cf, backend.J0, solver.kkt._kc, solver._E, np.array([H_CAP])]
+            fp, _ = pack_fields([np.asarray(a, dtype=np.float64) for a in floats], np.float64)
+            self._wo = ip[isl[INT_FIELDS.index("wo")]]
+            self._act = ip[isl[INT_FIELDS.index("act")]]
             self.v = np.empty(canon.nz)
-            self._act = np.zeros(nr + m, dtype=np.int64)
+            gfs = np.concatenate([fs, np.zeros(canon.nz + nr + canon.nz), cfs])
+            #: the fixed arguments of :func:`solve_step` after ``(x, k, w, margin)``
+            self.args = (ip, fp, rows._regs, rows.flat, self.c, canon._work, gfs, self.v)
 
     @property
     def iterations(self) -> int:
@@ -261,33 +342,7 @@ class PlainStep:
         filled."""
         r, cn = self._rows, self._canon
         if self.solves:
-            code: int = solve_step(
-                r.tape.ops,  # type: ignore[union-attr]
-                r._regs,
-                x,
-                r._x_regs,
-                r._out_regs,
-                r._var_idx,
-                r.flat,
-                r._check,
-                self._lay,
-                k,
-                w,
-                margin,
-                self.c,
-                cn._cf,
-                cn._dims,
-                H_CAP,
-                cn._work,
-                self._wo,
-                self._J0,
-                self._gfs,
-                self._giw,
-                self._kc,
-                self._E,
-                self.v,
-                self._act,
-            )
+            code: int = solve_step(x, k, w, margin, *self.args)
         else:
             code = prestep(
                 r.tape.ops,  # type: ignore[union-attr]

@@ -181,12 +181,17 @@ class SafetyFilter:
         self._use_tape = self._rows.tape is not None
         self._m_shape = (self.m,)
         self._plain: Any = None  # a cbfkit.filter.qpstep.PlainStep
+        self._one_call: Any = None  # the same, when it also solves and certifies
+        self._x_shape = (self.n,)
         if isinstance(self._solver, qp.QPSolver) and self._use_tape and not self.clfs:
             from ..qp.kernels import all_finite
             from . import qpstep
 
             self._plain = qpstep.PlainStep(self._rows, self._solver)
             self._all_finite = all_finite
+            if self._plain.solves:
+                self._one_call = self._plain
+                self._solve_step = qpstep.solve_step
         self._cse = cse  # the fused observed step (fastpath.observed_step) compiles alike
         self._fused = (
             self._float_path
@@ -529,6 +534,19 @@ class SafetyFilter:
             ParameterError: a bad time or margin.
         """
         t0 = time.perf_counter()
+        if (
+            self._one_call is not None
+            and w is None
+            and margin is None
+            and type(t) is float
+            and t == 0.0
+            and type(x) is np.ndarray
+            and x.dtype is _F64
+            and x.shape == self._x_shape
+        ):
+            done = self._solve_one_call(x, u_nominal, t0)
+            if done is not None:
+                return done
         xs = self._state(x)
         if t != 0.0 or type(t) is not float:
             t = checks.time(t)
@@ -560,6 +578,53 @@ class SafetyFilter:
             res.reason,
             self._no_clf if self._clf is None else self._clf.slack(res.u),
         )
+
+    def _solve_one_call(self, x: np.ndarray, u_nominal: Any, t0: float) -> FilterResult | None:
+        """:meth:`solve` of a plain call (float64 state, no ``w``, ``margin`` or ``t``) as one
+        compiled call (:func:`cbfkit.filter.qpstep.solve_step`); None when the step needs
+        the general path (a non-finite or unusual input, a step not certified in that call):
+        the general path then decides, and raises what it must."""
+        if u_nominal is None:
+            if not self._k_symbolic:
+                return None
+            kin = _EMPTY
+        elif (
+            type(u_nominal) is np.ndarray
+            and u_nominal.dtype is _F64
+            and u_nominal.shape == self._m_shape
+        ):
+            kin = u_nominal
+        else:
+            return None
+        one = self._one_call
+        code = self._solve_step(x, kin, _EMPTY, _EMPTY, *one.args)
+        if code >= one.CERTIFIED:
+            names = self._constraint_names
+            return FilterResult(
+                one.v.copy(),
+                self._rows.k.copy() if kin is _EMPTY else kin.copy(),
+                Status.FILTERED,
+                tuple([names[i] for i in one._act[: code - one.CERTIFIED].tolist()]),
+                self._no_slack,
+                self._rows.psi.copy(),
+                time.perf_counter() - t0,
+                int(one._wo[9]),
+                "",
+                self._no_clf,
+            )
+        if code == one.NOMINAL:
+            kv = self._rows.k.copy() if kin is _EMPTY else kin.copy()
+            return FilterResult(
+                kv,
+                kv.copy(),
+                Status.NOMINAL,
+                (),
+                self._no_slack,
+                self._rows.psi.copy(),
+                time.perf_counter() - t0,
+                clf_slack=self._no_clf,
+            )
+        return None
 
     def __call__(
         self,

@@ -40,6 +40,8 @@ __all__ = [
     "all_finite",
     "certify_canonical",
     "certify_fast",
+    "certify_into",
+    "certify_scratch",
     "certify_step",
     "fill",
     "offsets",
@@ -483,6 +485,14 @@ def _solve_on_set(
     return lam
 
 
+def certify_scratch(nr: int, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """The float and integer scratch of :func:`certify_into` for ``nr`` rows, ``nv`` variables."""
+    return (
+        np.empty(2 * nr * nv + nv * nv + nr * nr + 8 * nv + 6 * nr + 8),
+        np.empty(2 * nr + 2 * nv, dtype=np.int64),
+    )
+
+
 @_jit
 def certify_fast(
     k: np.ndarray,
@@ -506,6 +516,26 @@ def certify_fast(
         :data:`NOT_CLEAN` (a singular or ill-conditioned system, a wrong active set, or a check
         that failed: the general iteration of :class:`cbfkit.qp.verify.KKT` decides).
     """
+    nr, nv = dims[1], dims[0] + dims[2]
+    fs = np.empty(2 * nr * nv + nv * nv + nr * nr + 8 * nv + 6 * nr + 8)
+    ins = np.empty(2 * nr + 2 * nv, dtype=np.int64)
+    return certify_into(k, A, c, v0, kc, dims, v, act, fs, ins)
+
+
+@_jit
+def certify_into(
+    k: np.ndarray,
+    A: np.ndarray,
+    c: np.ndarray,
+    v0: np.ndarray,
+    kc: np.ndarray,
+    dims: np.ndarray,
+    v: np.ndarray,
+    act: np.ndarray,
+    fs: np.ndarray,
+    ins: np.ndarray,
+) -> int:
+    """:func:`certify_fast` with the caller's scratch (:func:`certify_scratch`)."""
     m, nr, na = dims[0], dims[1], dims[2]
     nv = m + na
     o = 0
@@ -528,8 +558,6 @@ def certify_fast(
             return NONFINITE
     # one float and one integer scratch for every array below (allocations cost more than
     # the arithmetic at these sizes)
-    fs = np.empty(2 * nr * nv + nv * nv + nr * nr + 8 * nv + 6 * nr + 8)
-    ins = np.empty(2 * nr + 2 * nv, dtype=np.int64)
     fo = 0
     # M = [A E]; f = (-2 P k, cost)
     M = fs[fo : fo + nr * nv].reshape((nr, nv))
@@ -750,10 +778,17 @@ def certify_step(
     round_rtol: float,
     v: np.ndarray,
     act: np.ndarray,
+    fs: np.ndarray,
+    ins: np.ndarray,
 ) -> int:
     """:func:`certify_canonical`, then every row checked to ``round_rtol`` of its terms at the
-    certified optimum (:func:`rows_hold`): the whole verification of a FILTERED step."""
-    count = certify_canonical(z, kb, cs, Dinv, scalars, whiten, k, A, c, kc, dims, v, act)
+    certified optimum (:func:`rows_hold`): the whole verification of a FILTERED step, with the
+    caller's scratch (``fs``: ``nv`` floats more than :func:`certify_scratch`'s)."""
+    nv = v.shape[0]
+    v0 = fs[:nv]
+    if not original(z, kb, cs, Dinv, scalars, whiten, v0):
+        return NONFINITE
+    count = certify_into(k, A, c, v0, kc, dims, v, act, fs[nv:], ins)
     if count >= 0 and not rows_hold(A, E, c, v, round_rtol):
         return NOT_HELD
     return count
