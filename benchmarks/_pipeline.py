@@ -275,6 +275,30 @@ def _daqp(plant: Plant, x0: np.ndarray, options: Mapping[str, Any]) -> Step:
     return step
 
 
+def _goldfarb_idnani(plant: Plant, x0: np.ndarray, options: Mapping[str, Any]) -> Step:
+    """cbfkit's compiled dual active-set solver called directly on the hand rows."""
+    from cbfkit.qp.backends.goldfarb_idnani import gi_solve, workspace
+
+    m, nb, b = plant.m, plant.nb, plant.bound
+    rows = _Rows(plant)
+    J0 = np.eye(m) / np.sqrt(2.0)  # H = 2 I = L L^T, J0 = L^-T
+    lb, ub = np.full(m, -b), np.full(m, b)
+    h = np.zeros(nb)
+    f = np.zeros(m)
+    fs, iw = workspace(m, nb)
+    y = np.empty(nb)
+    limit = int(options.get("max_iter", 0)) or 5 * (nb + 2 * m) + 10
+
+    def step(x: np.ndarray) -> np.ndarray:
+        f[:] = [-2.0 * v for v in rows(x, h)]
+        u = np.empty(m)
+        if gi_solve(J0, f, rows.G, h, lb, ub, limit, u, y, fs, iw) < 0:
+            raise RuntimeError("goldfarb_idnani: no solution")
+        return u
+
+    return step
+
+
 def _piqp(plant: Plant, x0: np.ndarray, options: Mapping[str, Any]) -> Step:
     import piqp
 
@@ -409,6 +433,7 @@ def _quadprog(plant: Plant, x0: np.ndarray, options: Mapping[str, Any]) -> Step:
 
 
 BARE: dict[str, Callable[[Plant, np.ndarray, Mapping[str, Any]], Step]] = {
+    "goldfarb_idnani": _goldfarb_idnani,
     "daqp": _daqp,
     "piqp": _piqp,
     "proxqp": _proxqp,

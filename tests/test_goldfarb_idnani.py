@@ -169,3 +169,38 @@ def test_one_call_step_equals_the_pipeline_chain():
     r1, r2 = one.solve(x, kn, margin=mg), chain.solve(x, kn, margin=mg)
     np.testing.assert_array_equal(r1.u, r2.u)
     assert r1.status == r2.status
+
+
+@pytest.mark.parametrize("bounded", [True, False])
+def test_compiled_least_violation_equals_the_general_phase(bounded):
+    """An infeasible step certified by the compiled link (cbfkit.qp.least_violation, in the
+    same call as the solve) gives the general least-violation phase's answer, status and
+    reason; with unbounded inputs the Farkas multipliers need the projection."""
+    kw = {"on_infeasible": "status", "weight": np.diag([1.0, 2.0, 0.5])}
+    if bounded:
+        kw["input_bounds"] = (np.full(3, -1.0), np.full(3, 1.0))
+    one = rows_filter(3, 5, solver="goldfarb_idnani", **kw)
+    chain = rows_filter(3, 5, solver="goldfarb_idnani", **kw)
+    chain._one_call = None
+    chain._plain.solves = False
+    chain._solver._lv = None  # the general phase: BVLS, Farkas in numpy, relaxed re-solve
+    rng = np.random.default_rng(11 + bounded)
+    linked = infeasible = 0
+    for _ in range(200):
+        A = rng.normal(size=(5, 3))
+        if not bounded:  # opposed rows: infeasible without bounds
+            A[1] = -A[0] * rng.uniform(0.5, 2.0)
+        c = rng.normal(size=5) - 1.0
+        x = rows_state(A, c, rng.normal(size=3))
+        one._one_call._info[1] = 0.0
+        r1, r2 = one.solve(x), chain.solve(x)
+        assert r1.status == r2.status, (r1, r2)
+        if r1.status is not cbfkit.Status.INFEASIBLE:
+            continue
+        infeasible += 1
+        linked += one._one_call._info[1] > 0.0 and r1.iterations > 0
+        assert np.abs(r1.u - r2.u).max() <= 1e-8 * max(1.0, np.abs(r2.u).max())
+        assert "Farkas certificate" in r1.message
+        if bounded:
+            assert np.all(r1.u >= -1.0) and np.all(r1.u <= 1.0)
+    assert infeasible >= 30 and linked >= 0.5 * infeasible

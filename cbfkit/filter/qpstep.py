@@ -25,10 +25,17 @@ import math
 import numba
 import numpy as np
 
-from ..qp import kernels
-from ..qp.backends.goldfarb_idnani import GoldfarbIdnaniBackend, gi_solve, workspace
+from ..qp import kernels, least_violation
+from ..qp.backends.goldfarb_idnani import (
+    GI_INFEASIBLE,
+    GoldfarbIdnaniBackend,
+    gi_solve,
+    workspace,
+)
 from ..qp.canonical import H_CAP
+from ..qp.least_violation import infeasible_step
 from ..qp.pipeline import QPSolver
+from ..qp.result import QPResult, Status
 from ..qp.verify import ROUND_RTOL
 from ..tape import run
 from .rows import CompiledRows
@@ -37,6 +44,7 @@ __all__ = [
     "CERTIFIED",
     "FILLED",
     "FILLED_CAPPED",
+    "INFEASIBLE",
     "NOMINAL",
     "OTHER",
     "PlainStep",
@@ -46,9 +54,9 @@ __all__ = [
 
 #: Outcomes of :func:`prestep` (FILLED_CAPPED: filled, with a row capped, ``Canonical.capped``).
 OTHER, NOMINAL, FILLED, FILLED_CAPPED = -1, 0, 1, 3
-#: :func:`solve_step` returns ``CERTIFIED + count`` for a certified answer with ``count``
-#: active constraints.
-CERTIFIED = 4
+#: :func:`solve_step` returns ``CERTIFIED + count`` for a certified FILTERED answer with
+#: ``count`` active constraints, ``INFEASIBLE + count`` for a certified INFEASIBLE one.
+CERTIFIED, INFEASIBLE = 4, 1 << 20
 
 
 @numba.njit(cache=True, nogil=True)
@@ -128,7 +136,9 @@ def prestep(
 
 #: The integer fields of :func:`solve_step`'s packed ``ip``, in order (``wo``: the offsets in
 #: ``work`` of ``q, G, ub, h, lb, kb, cs, scalars``, the iteration limit, the iterations, and
-#: where ``z`` starts in ``gfs``; ``cins``: the certificate's integer scratch).
+#: where ``z`` starts in ``gfs``, whether the least-violation link runs, the offsets in
+#: ``work`` of ``n`` and ``h_full``, and in ``gfs`` of its scratch and its ``info``;
+#: ``cins`` and ``lviw``: the certificate's and the link's integer scratch).
 INT_FIELDS = (
     "ops",
     "x_regs",
@@ -141,9 +151,10 @@ INT_FIELDS = (
     "giw",
     "act",
     "cins",
+    "lviw",
 )
 #: The float fields of its packed ``fp``, in order (``cap``: one entry).
-FLOAT_FIELDS = ("cf", "J0", "kc", "E", "cap")
+FLOAT_FIELDS = ("cf", "J0", "kc", "E", "cap", "lo", "hi")
 
 
 def pack_fields(arrays: list[np.ndarray], dtype: type) -> tuple[np.ndarray, list[slice]]:
@@ -152,7 +163,7 @@ def pack_fields(arrays: list[np.ndarray], dtype: type) -> tuple[np.ndarray, list
     head = 2 * len(arrays)
     sizes = [a.size for a in arrays]
     starts = np.cumsum([head, *sizes[:-1]])
-    out = np.empty(head + sum(sizes), dtype=dtype)
+    out: np.ndarray = np.empty(head + sum(sizes), dtype=dtype)
     sl = []
     for f, (a, st) in enumerate(zip(arrays, starts, strict=True)):
         out[2 * f], out[2 * f + 1] = st, st + a.size
@@ -188,7 +199,8 @@ def solve_step(
 
     Returns:
         :func:`prestep`'s outcome when it is not FILLED, FILLED / FILLED_CAPPED when the answer
-        was not certified here, else :data:`CERTIFIED` plus the number of active constraints.
+        was not certified here, else :data:`CERTIFIED` (:data:`INFEASIBLE` for a certified
+        infeasible step) plus the number of active constraints.
     """
     ops = ip[ip[0] : ip[1]].reshape((-1, 4))
     x_regs = ip[ip[2] : ip[3]]
@@ -201,11 +213,14 @@ def solve_step(
     giw = ip[ip[16] : ip[17]]
     act = ip[ip[18] : ip[19]]
     cins = ip[ip[20] : ip[21]]
+    lviw = ip[ip[22] : ip[23]]
     cf = fp[int(fp[0]) : int(fp[1])]
     J0 = fp[int(fp[2]) : int(fp[3])]
     kc = fp[int(fp[4]) : int(fp[5])]
     Ef = fp[int(fp[6]) : int(fp[7])]
     cap = fp[int(fp[8])]
+    lo = fp[int(fp[10]) : int(fp[11])]
+    hi = fp[int(fp[12]) : int(fp[13])]
     code = prestep(
         ops,
         regs,
@@ -240,14 +255,48 @@ def solve_step(
     top = wo[10]
     z = gfs[top : top + nz]
     y = gfs[top + nz : top + nz + nr]
-    it = gi_solve(J0.reshape((nz, nz)), q, G, h, lb, ub, wo[8], z, y, gfs[:top], giw)
-    if it < 0:
-        return code
-    wo[9] = it
     k = flat[lay[0] : lay[0] + m] if k_in.shape[0] == 0 else k_in
     A = flat[lay[2] : lay[2] + nr * m].reshape((nr, m))
     Dinv = cf[3 * m : 4 * m]  # kernels.CANON_CONST: lb, ub, D, Dinv lead
     whiten = cf[cf.shape[0] - 1] != 0.0
+    J0m = J0.reshape((nz, nz))
+    it = gi_solve(J0m, q, G, h, lb, ub, wo[8], z, y, gfs[:top], giw)
+    if it == GI_INFEASIBLE and wo[11] != 0:
+        # the least-violation link in the same call (cbfkit.qp.least_violation)
+        hh = work[wo[13] : wo[13] + nr] if scalars[1] != 0.0 else h
+        info = gfs[wo[15] : wo[15] + 3]
+        count = infeasible_step(
+            q,
+            G,
+            hh,
+            lb,
+            ub,
+            work[wo[12] : wo[12] + nr],
+            kb,
+            Dinv,
+            scalars,
+            whiten,
+            J0m,
+            k,
+            A,
+            c_out,
+            lo,
+            hi,
+            kc,
+            dims,
+            v,
+            act,
+            gfs[wo[14] : wo[15]],
+            lviw,
+            info,
+        )
+        if count < 0:
+            return code
+        wo[9] = int(info[2])
+        return INFEASIBLE + count
+    if it < 0:
+        return code
+    wo[9] = it
     count = kernels.certify_step(
         z,
         kb,
@@ -278,11 +327,12 @@ class PlainStep:
         solves: Whether a call also solves and certifies (the backend is compiled).
         v, iterations: The certified answer ``(u, a)`` and the solver's iterations, after a
             call that returned :data:`CERTIFIED` or more (``v`` is overwritten by the next call).
-        NOMINAL, FILLED, FILLED_CAPPED, OTHER, CERTIFIED: The outcomes (the module's constants).
+        NOMINAL, FILLED, FILLED_CAPPED, OTHER, CERTIFIED, INFEASIBLE: The outcomes (the
+            module's constants).
     """
 
     NOMINAL, FILLED, FILLED_CAPPED, OTHER = NOMINAL, FILLED, FILLED_CAPPED, OTHER
-    CERTIFIED = CERTIFIED
+    CERTIFIED, INFEASIBLE = CERTIFIED, INFEASIBLE
 
     def __init__(self, rows: CompiledRows, solver: QPSolver) -> None:
         canon = solver.canon
@@ -303,8 +353,15 @@ class PlainStep:
             names = ("q", "G", "ub", "h", "lb", "kb", "cs", "scalars")
             fs, giw = workspace(canon.nz, nr)
             cfs, cins = kernels.certify_scratch(nr, canon.nz)
-            # the offsets, the iteration limit, the iterations, where z starts in gfs
-            wo = np.array([at[f] for f in names] + [backend.max_iter, 0, fs.size], dtype=np.int64)
+            lv = solver._lv is not None  # the least-violation link applies (no aux columns)
+            lfs, lviw = least_violation.scratch(canon.nz, nr)
+            at_lv = fs.size + 2 * canon.nz + nr + cfs.size  # where its scratch starts in gfs
+            wo = np.array(
+                [at[f] for f in names]
+                + [backend.max_iter, 0, fs.size, int(lv), at["n"], at["h_full"]]
+                + [at_lv, at_lv + lfs.size],
+                dtype=np.int64,
+            )
             ints = [
                 rows.tape.ops,  # type: ignore[union-attr]
                 rows._x_regs,
@@ -317,14 +374,18 @@ class PlainStep:
                 giw,
                 np.zeros(nr + m, dtype=np.int64),
                 cins,
+                lviw,
             ]
             ip, isl = pack_fields([np.asarray(a, dtype=np.int64) for a in ints], np.int64)
-            floats = [canon._cf, backend.J0, solver.kkt._kc, solver._E, np.array([H_CAP])]
+            K = solver.kkt
+            floats = [canon._cf, backend.J0, K._kc, solver._E, np.array([H_CAP]), K.lo, K.hi]
             fp, _ = pack_fields([np.asarray(a, dtype=np.float64) for a in floats], np.float64)
             self._wo = ip[isl[INT_FIELDS.index("wo")]]
             self._act = ip[isl[INT_FIELDS.index("act")]]
             self.v = np.empty(canon.nz)
-            gfs = np.concatenate([fs, np.zeros(canon.nz + nr + canon.nz), cfs])
+            gfs = np.concatenate([fs, np.zeros(2 * canon.nz + nr), cfs, lfs, np.zeros(3)])
+            self._info = gfs[at_lv + lfs.size :]
+            self._solver = solver
             #: the fixed arguments of :func:`solve_step` after ``(x, k, w, margin)``
             self.args = (ip, fp, rows._regs, rows.flat, self.c, canon._work, gfs, self.v)
 
@@ -334,7 +395,16 @@ class PlainStep:
 
     def active(self, code: int) -> tuple[int, ...]:
         """The certified answer's active constraints (encoded as in ``QPResult.active``)."""
-        return tuple(self._act[: code - CERTIFIED].tolist())
+        return tuple(self._act[: code - (INFEASIBLE if code >= INFEASIBLE else CERTIFIED)].tolist())
+
+    def result(self, code: int, seconds: float) -> QPResult:
+        """The QP result of a call that returned :data:`CERTIFIED` or more."""
+        if code >= INFEASIBLE:
+            reason = self._solver.compiled_infeasible_reason(float(self._info[0]))
+            return self._solver.certified(
+                self.v, self.active(code), self.iterations, seconds, Status.INFEASIBLE, reason
+            )
+        return self._solver.certified(self.v, self.active(code), self.iterations, seconds)
 
     def __call__(self, x: np.ndarray, k: np.ndarray, w: np.ndarray, margin: np.ndarray) -> int:
         """One step at the state ``x`` (float64, shape (n,)); ``k``, ``w`` and ``margin``

@@ -376,12 +376,10 @@ class SafetyFilter:
                 return (rows.k.tolist() if own_k else kin.tolist()), None
             if code >= self._plain.CERTIFIED:  # solved and certified in the same call
                 kv = rows.k.copy() if own_k else kin
-                return kv.tolist(), self._solver.certified(  # type: ignore[union-attr]
-                    self._plain.v,
-                    self._plain.active(code),
-                    self._plain.iterations,
-                    time.perf_counter() - t0,
-                )
+                res = self._plain.result(code, time.perf_counter() - t0)
+                if res.status is Status.INFEASIBLE:
+                    self._check_status(xs, kv, rows.A, self._plain.c, res)
+                return kv.tolist(), res
             if code != self._plain.OTHER:
                 kv = rows.k.copy() if own_k else kin
                 return kv.tolist(), self._qp(xs, kv, rows.A, self._plain.c, filled=True)
@@ -598,7 +596,7 @@ class SafetyFilter:
             return None
         one = self._one_call
         code = self._solve_step(x, kin, _EMPTY, _EMPTY, *one.args)
-        if code >= one.CERTIFIED:
+        if one.CERTIFIED <= code < one.INFEASIBLE:
             names = self._constraint_names
             return FilterResult(
                 one.v.copy(),
@@ -610,6 +608,21 @@ class SafetyFilter:
                 time.perf_counter() - t0,
                 int(one._wo[9]),
                 "",
+                self._no_clf,
+            )
+        if code >= one.INFEASIBLE and self.on_infeasible == "status":
+            names = self._constraint_names
+            res = one.result(code, 0.0)
+            return FilterResult(
+                res.u,
+                self._rows.k.copy() if kin is _EMPTY else kin.copy(),
+                Status.INFEASIBLE,
+                tuple([names[i] for i in res.active]),
+                self._no_slack,
+                self._rows.psi.copy(),
+                time.perf_counter() - t0,
+                res.iterations,
+                res.reason,
                 self._no_clf,
             )
         if code == one.NOMINAL:

@@ -106,6 +106,14 @@ class QPSolver:
         self._warned = False
         self.soft = bool(layout.slack_cols.size)
         self.has_bounds = layout.has_bounds
+        # the compiled least-violation link (cbfkit.qp.least_violation): a definite QP solved
+        # by the compiled backend, without auxiliary columns
+        self._lv: tuple[np.ndarray, ...] | None = None
+        J0 = getattr(self.backend, "J0", None)
+        if J0 is not None and not layout.na:
+            from .least_violation import scratch
+
+            self._lv = (J0, *scratch(self.canon.nz, layout.nr), np.zeros(3))
 
     # --- the step ----------------------------------------------------------------------------
 
@@ -149,6 +157,10 @@ class QPSolver:
                     log.append(f"{self.name} (cold): {raw!r}, not verified")
             else:
                 log.append(f"{self.name}: {base._OUTCOME_NAMES[outcome]} ({raw!r})")
+                if outcome == base.CLAIMS_INFEASIBLE and self._lv is not None:
+                    res = self._infeasible_compiled(k, A, c, t0, iters)
+                    if res is not None:
+                        return res
             # any outcome: the least-violation phase certifies infeasibility or finds the
             # verified optimum from the least-violating point (a backend's 'failed' included)
             res = self._least_violation(k, A, c, t0, iters, log)
@@ -218,6 +230,46 @@ class QPSolver:
             log.append(f"least-violation phase: relaxed QP {raw!r}, not verified")
         log.append("feasible to rounding, but the optimum was not verified")
         return None
+
+    def _infeasible_compiled(
+        self, k: np.ndarray, A: np.ndarray, c: np.ndarray, t0: float, iters: int
+    ) -> QPResult | None:
+        """The least-violation phase in one compiled call (:mod:`cbfkit.qp.least_violation`);
+        None when one of its checks did not pass (the general phase then decides)."""
+        from .least_violation import infeasible_step
+
+        cn, K = self.canon, self.kkt
+        J0, fs, iw, info = self._lv  # type: ignore[misc]
+        count = infeasible_step(
+            cn.q,
+            cn.G,
+            cn.h_full if cn.capped else cn.h,
+            cn.lb,
+            cn.ub,
+            cn.n,
+            cn.kb,
+            cn.Dinv,
+            cn.scalars,
+            cn.whiten,
+            J0,
+            k,
+            A,
+            c,
+            K.lo,
+            K.hi,
+            K._kc,
+            K._dims,
+            v := np.empty(self.m),
+            K._act,
+            fs,
+            iw,
+            info,
+        )
+        if count < 0:
+            return None
+        cert = Certified(v, tuple(K._act[:count].tolist()), 0)
+        reason = self.compiled_infeasible_reason(float(info[0]))
+        return self._result(cert, Status.INFEASIBLE, iters + int(info[2]), t0, reason)
 
     def _farkas_margin(self, c: np.ndarray, v1: np.ndarray, viol: np.ndarray) -> float:
         """How surely the rows and bounds admit no point (:func:`farkas_margin`), from the
@@ -445,14 +497,28 @@ class QPSolver:
     # --- results -----------------------------------------------------------------------------
 
     def certified(
-        self, v: np.ndarray, active: tuple[int, ...], iterations: int, seconds: float
+        self,
+        v: np.ndarray,
+        active: tuple[int, ...],
+        iterations: int,
+        seconds: float,
+        status: Status = Status.FILTERED,
+        reason: str = "",
     ) -> QPResult:
-        """The FILTERED result of an answer ``v = (u, a)`` certified by the caller's compiled
-        step (:func:`cbfkit.filter.qpstep.solve_step`: the same verification as this chain's
-        first link) in ``seconds`` [s]; ``v`` is copied."""
-        res = self._result(Certified(v.copy(), active, 0), Status.FILTERED, iterations, 0.0)
+        """The result of an answer ``v = (u, a)`` certified by the caller's compiled step
+        (:func:`cbfkit.filter.qpstep.solve_step`: the same checks as this chain's first link,
+        or as :mod:`cbfkit.qp.least_violation` for INFEASIBLE) in ``seconds`` [s]; ``v`` is
+        copied."""
+        res = self._result(Certified(v.copy(), active, 0), status, iterations, 0.0, reason)
         res.solve_time = seconds
         return res
+
+    def compiled_infeasible_reason(self, margin: float) -> str:
+        """The reason of an INFEASIBLE step certified by the compiled least-violation link."""
+        return (
+            f"{self.name}: claims infeasible ('infeasible (no step)'); infeasible: the least "
+            f"violation has a Farkas certificate (margin {margin:.3g} of its terms)"
+        )
 
     def _result(
         self, cert: Certified, status: Status, iters: int, t0: float, reason: str = ""

@@ -1,0 +1,344 @@
+"""The least-violation link of a definite QP, compiled: an infeasible step in one call.
+
+When the dual active-set backend (:mod:`cbfkit.qp.backends.goldfarb_idnani`) finds no point,
+the step is INFEASIBLE only if that is certified, and its input must be the least-violating
+one (:mod:`cbfkit.qp.pipeline`, step 3). For a QP with a positive definite Hessian and no
+auxiliary columns, :func:`infeasible_step` does the whole link in one compiled call:
+
+1. **Least violation.** In the canonical form (rows of unit norm), the QP with every row
+   given a violation ``sigma_i >= 0`` priced at ``rho / 2 sigma_i^2`` is definite, and the
+   same dual active-set solve answers it. For large ``rho`` its point minimises the summed
+   squared violations first and the QP's cost second; it is accepted only when it meets the
+   least-squares optimality conditions to ``LSQ_RTOL`` of each column's terms (the test the
+   pipeline applies to any phase-1 point); otherwise ``rho`` is raised and the solve repeated.
+2. **Certificate.** The violations, in the rows' own units, give Farkas multipliers
+   ``y_i = viol_i / n_i^2``; where a column has no bound on the side the combination points to,
+   ``y`` is first projected onto the combinations that leave it at zero. The step is INFEASIBLE
+   only when the margin of that certificate exceeds ``LV_RTOL`` of its terms.
+3. **Answer.** Each row relaxed by exactly its violation, the least-violating point is polished
+   and certified as the optimum of the relaxed QP (:func:`cbfkit.qp.kernels.certify_into`).
+
+Any step that does not pass a check returns a failure code, and the pipeline's general chain
+(which decides every case, more slowly) takes the step: this link only ever returns what the
+chain would have certified.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from . import kernels
+from .backends.goldfarb_idnani import gi_solve
+
+__all__ = ["LSQ_RTOL", "LV_RTOL", "infeasible_step", "scratch"]
+
+#: The least-squares optimality conditions hold to this fraction of each column's terms.
+LSQ_RTOL = 1e-9
+#: The Farkas margin above which the step is certified INFEASIBLE here (the pipeline looks for
+#: a feasible optimum below it).
+LV_RTOL = 1e-6
+#: The first violation price, times ``max(1, |q|)`` (canonical units); raised at most
+#: ``_TRIES - 1`` times, up to ``_RHO_MAX``.
+_RHO0 = 1e9
+_RHO_MAX = 1e15
+_TRIES = 3
+
+#: Failure codes (a certified INFEASIBLE answer returns its number of active constraints).
+NO_SOLVE, NOT_LEAST, NO_CERTIFICATE, NOT_CERTIFIED = -1, -2, -3, -4
+
+_jit = numba.njit(cache=True, nogil=True)
+
+
+def scratch(nz: int, nr: int) -> tuple[np.ndarray, np.ndarray]:
+    """The float and integer scratch of :func:`infeasible_step`."""
+    n1 = nz + nr
+    cf, ci = kernels.certify_scratch(nr, nz)
+    size = n1 * n1 + 4 * n1 + nr * n1 + nr + (2 * n1 * n1 + 4 * n1 + 1) + 4 * nr + nz
+    size += nr * nz + nz * nz + 3 * nz + cf.size
+    return np.zeros(size), np.zeros(n1 + nr + 2 * n1 + nr + 2 * nz + ci.size, dtype=np.int64)
+
+
+@_jit
+def _farkas(
+    A: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray, y: np.ndarray, feas: float
+) -> float:
+    """:func:`cbfkit.qp.verify.farkas_margin` (the same arithmetic, compiled)."""
+    nr, m = A.shape
+    anyp = False
+    for i in range(nr):
+        if y[i] < 0.0:
+            return 0.0
+        if y[i] > 0.0:
+            anyp = True
+    if not anyp:
+        return 0.0
+    total, size = 0.0, 0.0
+    for i in range(nr):
+        total += y[i] * c[i]
+        size += y[i] * abs(c[i])
+    for j in range(m):
+        a, sz = 0.0, 0.0
+        for i in range(nr):
+            a += A[i, j] * y[i]
+            sz += abs(A[i, j]) * y[i]
+        if abs(a) <= 1e-12 * sz:
+            continue
+        top = a * hi[j] if a > 0.0 else a * lo[j]
+        if not math.isfinite(top):
+            return 0.0
+        total += top
+        size += abs(top)
+    if not total < -feas * size:
+        return 0.0
+    return -total / size
+
+
+@_jit
+def infeasible_step(
+    q: np.ndarray,
+    G: np.ndarray,
+    h: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    n: np.ndarray,
+    kb: np.ndarray,
+    Dinv: np.ndarray,
+    scalars: np.ndarray,
+    whiten: bool,
+    J0: np.ndarray,
+    k: np.ndarray,
+    A: np.ndarray,
+    c: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    kc: np.ndarray,
+    dims: np.ndarray,
+    v: np.ndarray,
+    act: np.ndarray,
+    fs: np.ndarray,
+    iw: np.ndarray,
+    info: np.ndarray,
+) -> int:
+    """The least-violation link (module docstring) of the canonical step ``q, G, h`` (``h``
+    uncapped), ``lb, ub``, with row norms ``n``, centre ``kb``, ``Dinv`` and ``scalars`` of
+    :class:`~cbfkit.qp.canonical.Canonical`, ``J0 = L^-T`` of its Hessian; ``k, A, c, lo, hi``
+    the step in the rows' units (no auxiliary columns); ``kc, dims`` the certificate's data.
+
+    Writes the certified answer into ``v`` and ``act`` and ``[margin, rho, iterations]`` into
+    ``info``.
+
+    Returns:
+        The number of active constraints of the certified INFEASIBLE answer, or a failure code
+        (:data:`NO_SOLVE`, :data:`NOT_LEAST`, :data:`NO_CERTIFICATE`, :data:`NOT_CERTIFIED`).
+    """
+    nz, nr = q.shape[0], h.shape[0]
+    m = nz
+    n1 = nz + nr
+    o = 0
+    J1 = fs[o : o + n1 * n1].reshape((n1, n1))
+    o += n1 * n1
+    q1 = fs[o : o + n1]
+    o += n1
+    lb1 = fs[o : o + n1]
+    o += n1
+    ub1 = fs[o : o + n1]
+    o += n1
+    x1 = fs[o : o + n1]
+    o += n1
+    G1 = fs[o : o + nr * n1].reshape((nr, n1))
+    o += nr * n1
+    y1 = fs[o : o + nr]
+    o += nr
+    gsz = 2 * n1 * n1 + 4 * n1 + 1
+    gfs = fs[o : o + gsz]
+    o += gsz
+    e = fs[o : o + nr]
+    o += nr
+    viol = fs[o : o + nr]
+    o += nr
+    y = fs[o : o + nr]
+    o += nr
+    c2 = fs[o : o + nr]
+    o += nr
+    v0 = fs[o : o + nz]
+    o += nz
+    N = fs[o : o + nr * nz]  # the projection's (|Z|, |S|) system, then its Gram matrix
+    o += nr * nz
+    K = fs[o : o + nz * nz]
+    o += nz * nz
+    t = fs[o : o + nz]
+    o += nz
+    a = fs[o : o + nz]
+    o += nz
+    asz = fs[o : o + nz]
+    o += nz
+    cfs = fs[o:]
+    giw = iw[0 : n1 + nr + 2 * n1]
+    oi = n1 + nr + 2 * n1
+    S = iw[oi : oi + nr]
+    Z = iw[oi + nr : oi + nr + nz]
+    keep = iw[oi + nr + nz : oi + nr + 2 * nz].view(np.bool_)
+    cins = iw[oi + nr + 2 * nz :]
+
+    # --- 1. the least-violating point, by the priced violations --------------------------
+    qn = 1.0
+    for j in range(nz):
+        qn = max(qn, abs(q[j]))
+    rho = _RHO0 * qn
+    for i in range(n1):
+        for j in range(n1):
+            J1[i, j] = 0.0
+    for i in range(nz):
+        for j in range(nz):
+            J1[i, j] = J0[i, j]
+    for i in range(nr):
+        for j in range(nz):
+            G1[i, j] = G[i, j]
+        for j in range(nr):
+            G1[i, nz + j] = -1.0 if i == j else 0.0
+    for j in range(nz):
+        q1[j] = q[j]
+        lb1[j] = lb[j]
+        ub1[j] = ub[j]
+    for i in range(nr):
+        q1[nz + i] = 0.0
+        lb1[nz + i] = 0.0
+        ub1[nz + i] = np.inf
+    least = False
+    its = 0
+    for _try in range(_TRIES):
+        for i in range(nr):
+            J1[nz + i, nz + i] = 1.0 / math.sqrt(rho)
+        it = gi_solve(J1, q1, G1, h, lb1, ub1, 10 * (nr + 2 * n1) + 10, x1, y1, gfs, giw)
+        if it < 0:
+            return NO_SOLVE
+        its += it
+        for j in range(nz):
+            x1[j] = min(max(x1[j], lb[j]), ub[j])
+        for i in range(nr):
+            r = -h[i]
+            for j in range(nz):
+                r += G[i, j] * x1[j]
+            e[i] = max(r, 0.0)
+        # the least-squares optimality conditions, each column against its own terms
+        need = 1.0
+        for j in range(nz):
+            g, tol = 0.0, 0.0
+            for i in range(nr):
+                g += G[i, j] * e[i]
+                tol += abs(G[i, j]) * e[i]
+            tol *= LSQ_RTOL
+            at_lo, at_hi = x1[j] <= lb[j], x1[j] >= ub[j]
+            bad = 0.0
+            if not at_lo and not at_hi:
+                bad = abs(g)
+            elif at_lo and not at_hi and g < 0.0:
+                bad = -g
+            elif at_hi and not at_lo and g > 0.0:
+                bad = g
+            if bad > tol:
+                need = max(need, bad / max(tol, 1e-300))
+        if need <= 1.0:
+            least = True
+            break
+        rho *= max(100.0, 10.0 * need)
+        if rho > _RHO_MAX:
+            break
+    info[1] = rho
+    info[2] = its
+    if not least:
+        return NOT_LEAST
+
+    # --- 2. the certificate, in the rows' units -------------------------------------------
+    s = scalars[0]
+    for j in range(m):
+        d = x1[j] * s
+        if whiten:
+            d *= Dinv[j]
+        v0[j] = min(max(kb[j] + d, lo[j]), hi[j])
+    eps = 2.220446049250313e-16
+    ns = 0
+    for i in range(nr):
+        r = c[i]
+        sc = abs(c[i])
+        for j in range(m):
+            r += A[i, j] * v0[j]
+            sc += abs(A[i, j] * v0[j])
+        viol[i] = max(-r, 0.0)
+        noise = 8.0 * (m + 1) * eps * sc
+        y[i] = viol[i] / (n[i] * n[i]) if viol[i] > noise else 0.0
+        if y[i] > 0.0:
+            S[ns] = i
+            ns += 1
+    if ns == 0:
+        return NO_CERTIFICATE
+    margin = _farkas(A, c, lo, hi, y, 1e-9)
+    # columns the combination must leave at zero: no bound on its side, or rounding-sized
+    nzc = 0
+    for j in range(m):
+        aj, sj = 0.0, 0.0
+        for w in range(ns):
+            i = S[w]
+            aj += A[i, j] * y[i]
+            sj += abs(A[i, j]) * y[i]
+        a[j], asz[j] = aj, sj
+        if (
+            (aj > 0.0 and not math.isfinite(hi[j]))
+            or (aj < 0.0 and not math.isfinite(lo[j]))
+            or (aj != 0.0 and abs(aj) <= 1e-6 * sj)
+        ):
+            Z[nzc] = j
+            nzc += 1
+    if nzc > 0:
+        # w = y n on S, minus its part that moves the columns Z: w - N^T (N N^T)^+ N w, with
+        # N = (A[S][:, Z] / n[S])^T
+        Nm = N[: nzc * ns].reshape((nzc, ns))
+        for zc in range(nzc):
+            for w in range(ns):
+                i = S[w]
+                Nm[zc, w] = A[i, Z[zc]] / n[i]
+        Km = K[: nzc * nzc].reshape((nzc, nzc))
+        for z1 in range(nzc):
+            tt = 0.0
+            for w in range(ns):
+                tt += Nm[z1, w] * y[S[w]] * n[S[w]]
+            t[z1] = tt
+            for z2 in range(nzc):
+                kk = 0.0
+                for w in range(ns):
+                    kk += Nm[z1, w] * Nm[z2, w]
+                Km[z1, z2] = kk
+        kernels._cholesky_skip(Km, nzc, keep)
+        for zc in range(nzc):
+            if not keep[zc]:
+                t[zc] = 0.0
+        kernels._cho_solve(Km, nzc, t)
+        ok = True
+        for w in range(ns):
+            i = S[w]
+            ww = y[i] * n[i]
+            for zc in range(nzc):
+                ww -= Nm[zc, w] * t[zc]
+            if ww < 0.0:
+                ok = False
+            c2[w] = ww  # scratch: the projected multipliers
+        if ok:
+            for i in range(nr):
+                e[i] = 0.0  # scratch: yp
+            for w in range(ns):
+                e[S[w]] = c2[w] / n[S[w]]
+            margin = max(margin, _farkas(A, c, lo, hi, e, 1e-9))
+    info[0] = margin
+    if not margin > LV_RTOL:
+        return NO_CERTIFICATE
+
+    # --- 3. the answer: the optimum of the QP with each row relaxed by its violation -------
+    for i in range(nr):
+        c2[i] = c[i] + viol[i]
+    count = kernels.certify_into(k, A, c2, v0, kc, dims, v, act, cfs, cins)
+    if count < 0:
+        return NOT_CERTIFIED
+    return count
