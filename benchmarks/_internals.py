@@ -43,6 +43,20 @@ def kind(name: str) -> str:
     return "native" if name in native_backends() else "generic"
 
 
+def takes(name: str, H: np.ndarray) -> bool:
+    """Whether the backend takes the Hessian ``H`` (a definite-only one refuses a singular H)."""
+    from cbfkit.qp import registry
+
+    return not (registry.info(name).definite and np.linalg.eigvalsh(H).min() <= 0.0)
+
+
+def has_generic(name: str) -> bool:
+    """Whether qpsolvers knows the name (cbfkit's own backends have no generic path)."""
+    import qpsolvers
+
+    return name in qpsolvers.available_solvers
+
+
 def make_backend(name: str, H: np.ndarray, nc: int, generic: bool = False) -> Any:
     """A backend built on its own for the canonical QP (``solve(q, G, h, lb, ub)`` per QP)."""
     from cbfkit.qp.backends import make

@@ -230,7 +230,26 @@ def bare_quadprog(H: np.ndarray, qps: Sequence[QP], options: Mapping[str, Any]) 
     return step, pool
 
 
+def bare_goldfarb_idnani(H: np.ndarray, qps: Sequence[QP], options: Mapping[str, Any]) -> Bare:
+    """cbfkit's compiled dual active-set kernel called directly (``J0 = L^-T`` once)."""
+    from cbfkit.qp.backends.goldfarb_idnani import gi_solve, workspace
+
+    nz, nc = H.shape[0], qps[0][1].shape[0]
+    J0 = np.ascontiguousarray(np.linalg.inv(np.linalg.cholesky(H)).T)
+    fs, iw = workspace(nz, nc)
+    y = np.empty(nc)
+    limit = int(options.get("max_iter", 0)) or 5 * (nc + 2 * nz) + 10
+
+    def step(q: np.ndarray, G: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray):
+        z = np.empty(nz)
+        gi_solve(J0, q, G, h, lb, ub, limit, z, y, fs, iw)
+        return z
+
+    return step, [tuple(p) for p in qps]
+
+
 BARE: dict[str, Callable[[np.ndarray, Sequence[QP], Mapping[str, Any]], Bare]] = {
+    "goldfarb_idnani": bare_goldfarb_idnani,
     "daqp": bare_daqp,
     "osqp": bare_osqp,
     "clarabel": bare_clarabel,
@@ -243,6 +262,7 @@ BARE: dict[str, Callable[[np.ndarray, Sequence[QP], Mapping[str, Any]], Bare]] =
 #: Each solver's own defaults, for the settings table: everything at the solver's default but
 #: the verbosity (and Clarabel's presolve, which forbids the in-place updates used here).
 OWN_DEFAULTS: dict[str, dict[str, Any]] = {
+    "goldfarb_idnani": {},
     "daqp": {},
     "osqp": {"verbose": False},
     "clarabel": {"verbose": False, "presolve_enable": False},

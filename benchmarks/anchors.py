@@ -373,8 +373,10 @@ def _pipeline_rows(cfg: Config, plant: pipeline.Plant, rounds: int) -> list[dict
     pool = [(x,) for x in X]
     cases: dict[str, Any] = {f"solve {s}": (f.solve, pool) for s, f in flts.items()}
     H = 2.0 * np.eye(plant.m)
-    for s in dict.fromkeys(f.solver for f in flts.values()):
-        if s not in pipeline.BARE:
+    # the resolved solvers' bare pipelines, and DAQP's (the issue's anchor: one persistent
+    # daqp.Model) whatever auto resolves to
+    for s in dict.fromkeys([*(f.solver for f in flts.values()), "daqp"]):
+        if s not in pipeline.BARE or s not in internals.qp_backends():
             continue
         native = s in internals.native_backends()
         opts = internals.backend_options(internals.make_backend(s, H, plant.nb)) if native else {}
@@ -396,6 +398,7 @@ def _pipeline_rows(cfg: Config, plant: pipeline.Plant, rounds: int) -> list[dict
         name = flts[s].solver
         sv = t[f"solve {s}"]
         bare = t.get(f"bare {name}")
+        daqp = t.get("bare daqp")
         out.append(
             {
                 "plant": plant.name,
@@ -408,6 +411,7 @@ def _pipeline_rows(cfg: Config, plant: pipeline.Plant, rounds: int) -> list[dict
                 "target_1.5x": (sv.median_us / bare.median_us <= TARGET_BARE)
                 if bare and s == "auto"
                 else "",
+                "solve/bare_daqp": _ratio(sv.median_us, daqp.median_us) if daqp else float("nan"),
                 "solve_err": errs[f"solve {s}"],
                 "bare_err": errs.get(f"bare {name}", float("nan")),
                 "reference": method,
@@ -455,7 +459,9 @@ def _pipeline_table(cfg: Config) -> Table:
             f"{rounds} interleaved rounds. `bare`: the rows written by hand on floats into "
             "preallocated arrays, the same solver's native object updated and solved, with "
             "cbfkit's settings for it (quadprog: `solve_qp` per call); for `auto`, the bare "
-            f"pipeline of the solver it resolves to. Target for `auto`: solve/bare <= "
+            f"pipeline of the solver it resolves to (for `goldfarb_idnani`, cbfkit's compiled "
+            "solver called directly on the hand rows). `solve/bare_daqp`: against the bare DAQP "
+            f"pipeline (one persistent daqp.Model). Target for `auto`: solve/bare <= "
             f"{TARGET_BARE:g}. Errors against the exact optimum. The last row is the one-input "
             "exact path: `flt(x)` against the compiled rows alone."
         ),
@@ -470,6 +476,7 @@ def _pipeline_table(cfg: Config) -> Table:
             "bare_p95_us",
             "solve/bare",
             "target_1.5x",
+            "solve/bare_daqp",
             "solve_err",
             "bare_err",
         ),

@@ -269,6 +269,8 @@ def _backends_table(
     cases: dict[str, Any] = {}
     objs: dict[str, Any] = {}
     for name in _qp_solvers():
+        if not internals.takes(name, H):
+            continue
         if name in native:
             b = internals.make_backend(name, H, nc)
             objs[f"native {name}"] = b
@@ -276,9 +278,10 @@ def _backends_table(
             options = internals.backend_options(b)
         else:
             options = {}
-        g = internals.make_backend(name, H, nc, generic=True)
-        objs[f"generic {name}"] = g
-        cases[f"generic {name}"] = (g.solve, qps)
+        if internals.has_generic(name):
+            g = internals.make_backend(name, H, nc, generic=True)
+            objs[f"generic {name}"] = g
+            cases[f"generic {name}"] = (g.solve, qps)
         if name in BARE:
             step, pool = BARE[name](H, qps, options)
             cases[f"bare {name}"] = (step, pool)
@@ -301,6 +304,8 @@ def _backends_table(
         t = interleaved(cases, rounds)
     rows = []
     for name in _qp_solvers():
+        if not internals.takes(name, H):
+            continue
         nat, gen, bare = (t.get(f"{w} {name}") for w in ("native", "generic", "bare"))
         row: dict[str, Any] = {"case": case.name, "solver": name, "qps": len(qps)}
         if nat is not None:
@@ -336,6 +341,8 @@ def _settings_rows(cfg, case, H, nc, qps, refs, rounds) -> list[dict[str, Any]]:
     cases, errs, fails = {}, {}, {}
     for name in _qp_solvers():
         if name not in internals.native_backends() or name not in BARE:
+            continue
+        if not internals.takes(name, H):
             continue
         ours = internals.backend_options(internals.make_backend(name, H, nc))
         for label, opts in (("cbfkit", ours), ("own", OWN_DEFAULTS[name])):
