@@ -204,3 +204,59 @@ def test_compiled_least_violation_equals_the_general_phase(bounded):
         if bounded:
             assert np.all(r1.u >= -1.0) and np.all(r1.u <= 1.0)
     assert infeasible >= 30 and linked >= 0.5 * infeasible
+
+
+def test_the_one_call_certificate_refuses_wrong_answers():
+    """The certificate inside the one-call step (kernels.certify_step) given the solver's
+    answer scaled, zeroed, stale or not finite: it refuses it, or returns the exact optimum
+    (its polish is a function of the step and the active set), never another point."""
+    from cbfkit.qp import kernels
+    from cbfkit.qp.verify import ROUND_RTOL
+
+    bounds = (np.full(3, -2.0), np.full(3, 2.0))
+    flt = rows_filter(3, 4, solver="goldfarb_idnani", input_bounds=bounds, on_infeasible="status")
+    sol = flt._solver
+    cn, K = sol.canon, sol.kkt
+    fs, ins = kernels.certify_scratch(4, 3)
+    fs = np.concatenate([np.zeros(3), fs])
+    rng = np.random.default_rng(5)
+    previous = None
+    refused = exact = 0
+    for _ in range(150):
+        A, c, k = rng.normal(size=(4, 3)), rng.normal(size=4), 2.0 * rng.normal(size=3)
+        res = flt.solve(rows_state(A, c, k))
+        if res.status is not cbfkit.Status.FILTERED:
+            continue
+        cn.fill(k, A, c)
+        z = (res.u - cn.kb) * cn.D / cn.s  # the canonical answer
+        faults = [1.5 * z, np.zeros(3), z + 0.3, np.full(3, np.nan)]
+        if previous is not None:
+            faults.append(previous)
+        previous = z
+        for bad in faults:
+            v, act = np.empty(3), np.zeros(7, dtype=np.int64)
+            count = kernels.certify_step(
+                bad,
+                cn.kb,
+                cn.cs,
+                cn.Dinv,
+                cn.scalars,
+                cn.whiten,
+                k,
+                A,
+                c,
+                K._kc,
+                K._dims,
+                sol._E,
+                ROUND_RTOL,
+                v,
+                act,
+                fs,
+                ins,
+            )
+            if count < 0:
+                refused += 1
+                continue
+            exact += 1
+            assert np.abs(v - res.u).max() <= 1e-12 * max(1.0, np.abs(res.u).max())
+    assert refused >= 100 and exact >= 1
