@@ -260,3 +260,14 @@ def test_the_one_call_certificate_refuses_wrong_answers():
             exact += 1
             assert np.abs(v - res.u).max() <= 1e-12 * max(1.0, np.abs(res.u).max())
     assert refused >= 100 and exact >= 1
+
+
+def test_auto_passes_over_a_hessian_it_cannot_factor():
+    from cbfkit.qp.problem import Layout
+    from cbfkit.qp.solver import make_solver
+
+    P = np.array([[1.0, 1.0], [1.0, 1.0]])  # singular: no Cholesky factor
+    layout = Layout(P, np.full(2, -1.0), np.full(2, 1.0), 2, ())
+    assert make_solver("auto", layout).name == registry.AUTO_ORDER[1]
+    with pytest.raises(ValueError, match=r"could not be factored"):
+        make_solver("goldfarb_idnani", layout)

@@ -46,4 +46,11 @@ def make_solver(
         return IntervalSolver(layout)
     if entry.name == "closed_form":
         return ClosedFormSolver(layout)
+    if name == "auto" and entry.definite:
+        from .backends.goldfarb_idnani import HessianNotDefinite
+
+        try:
+            return QPSolver(entry.name, layout, options, time_limit)
+        except HessianNotDefinite:  # too close to singular to factor: the next backend
+            entry = registry.resolve(name, layout.m, layout.nr, layout.has_bounds, aux, True)
     return QPSolver(entry.name, layout, options, time_limit)

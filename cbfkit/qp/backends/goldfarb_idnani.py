@@ -50,7 +50,14 @@ from cbfkit.qp.backends.base import (
     check_option_names,
 )
 
-__all__ = ["GI_INFEASIBLE", "GI_LIMIT", "GI_NONFINITE", "GoldfarbIdnaniBackend", "gi_solve"]
+__all__ = [
+    "GI_INFEASIBLE",
+    "GI_LIMIT",
+    "GI_NONFINITE",
+    "GoldfarbIdnaniBackend",
+    "HessianNotDefinite",
+    "gi_solve",
+]
 
 #: Failure codes of :func:`gi_solve` (a solved QP returns its iteration count, >= 0).
 GI_INFEASIBLE, GI_LIMIT, GI_NONFINITE = -1, -2, -3
@@ -58,6 +65,9 @@ GI_INFEASIBLE, GI_LIMIT, GI_NONFINITE = -1, -2, -3
 #: A constraint is violated when ``a^T z - b`` exceeds this fraction of ``max(1, |b|)``
 #: (canonical rows have unit norm and O(1) data).
 VIOLATION_TOL = 1e-12
+#: A Hessian whose Cholesky pivots span more than this ratio (condition number above about
+#: 1e14) is refused as numerically singular.
+PIVOT_RTOL = 1e-7
 #: A primal direction is zero when ``||J_2^T a||^2`` is below this fraction of ``||J^T a||^2``.
 DIRECTION_TOL = 1e-20
 
@@ -279,6 +289,10 @@ def gi_solve(
             nact -= 1
 
 
+class HessianNotDefinite(ValueError):
+    """The QP's Hessian has no Cholesky factor (singular, or too close to it)."""
+
+
 class GoldfarbIdnaniBackend(Backend):
     """The compiled dual active-set solver (see the module docstring)."""
 
@@ -298,11 +312,14 @@ class GoldfarbIdnaniBackend(Backend):
         self.max_iter = int(mi) or 5 * (nc + 2 * nz) + 10
         try:
             L = np.linalg.cholesky(np.asarray(self.H, dtype=np.float64))
+            piv = np.diag(L)
+            if not piv.min() > PIVOT_RTOL * piv.max():  # numerically singular
+                raise np.linalg.LinAlgError(f"Cholesky pivots {piv.min():.3g} .. {piv.max():.3g}")
         except np.linalg.LinAlgError as exc:
-            raise ValueError(
-                "backend 'goldfarb_idnani' needs a positive definite Hessian; this QP's is "
-                "singular (l1 slack or linear-cost columns). Fix: use another backend, e.g. "
-                "'daqp', or solver='auto'."
+            raise HessianNotDefinite(
+                "backend 'goldfarb_idnani' needs a positive definite Hessian; this QP's could "
+                "not be factored (l1 slack or linear-cost columns, or a weight too close to "
+                "singular). Fix: use another backend, e.g. 'daqp', or solver='auto'."
             ) from exc
         self.J0 = np.ascontiguousarray(np.linalg.inv(L).T)
         self._fs, self._iw = workspace(nz, nc)
