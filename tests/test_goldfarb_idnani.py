@@ -271,3 +271,21 @@ def test_auto_passes_over_a_hessian_it_cannot_factor():
     assert make_solver("auto", layout).name == registry.AUTO_ORDER[1]
     with pytest.raises(ValueError, match=r"could not be factored"):
         make_solver("goldfarb_idnani", layout)
+
+
+def test_violated_void_row_is_certified_infeasible():
+    """Long profile: a row no input moves (0 >= 1) beside two satisfiable rows, tiny weight and
+    no bounds; the general phase had no phase-1 backend for this solver and said FAILED."""
+    from qp_cases import make_case
+
+    case = make_case(
+        [[-3.0, -3.0], [0.0, 0.0], [-3.0, -3.0]],
+        [-3.0, -1.0, -2.0],
+        [-3.0, -3.0],
+        P=[[1e-6, 0.0], [0.0, 1e-6]],
+    )
+    for solver in ("goldfarb_idnani", "daqp"):
+        res = case.filter(solver).solve(case.state())
+        assert res.status is cbfkit.Status.INFEASIBLE, (solver, res)
+        assert "Farkas certificate (margin 1 of its terms)" in res.message
+        np.testing.assert_allclose(res.u, [-3.0, -3.0])  # the nominal meets the movable rows

@@ -158,7 +158,7 @@ class QPSolver:
             else:
                 log.append(f"{self.name}: {base._OUTCOME_NAMES[outcome]} ({raw!r})")
                 if outcome == base.CLAIMS_INFEASIBLE and self._lv is not None:
-                    res = self._infeasible_compiled(k, A, c, t0, iters)
+                    res = self._infeasible_compiled(k, A, c, t0, iters, log[-1])
                     if res is not None:
                         return res
             # any outcome: the least-violation phase certifies infeasibility or finds the
@@ -168,6 +168,10 @@ class QPSolver:
                 return res
         else:
             log.append("a row no input can move is violated")
+            if self._lv is not None:
+                res = self._infeasible_compiled(k, A, c, t0, iters, log[0])
+                if res is not None:
+                    return res
             res = self._least_violation(k, A, c, t0, iters, log)
             if res is not None:
                 return res
@@ -232,7 +236,7 @@ class QPSolver:
         return None
 
     def _infeasible_compiled(
-        self, k: np.ndarray, A: np.ndarray, c: np.ndarray, t0: float, iters: int
+        self, k: np.ndarray, A: np.ndarray, c: np.ndarray, t0: float, iters: int, why: str
     ) -> QPResult | None:
         """The least-violation phase in one compiled call (:mod:`cbfkit.qp.least_violation`);
         None when one of its checks did not pass (the general phase then decides)."""
@@ -268,7 +272,7 @@ class QPSolver:
         if count < 0:
             return None
         cert = Certified(v, tuple(K._act[:count].tolist()), 0)
-        reason = self.compiled_infeasible_reason(float(info[0]))
+        reason = self.compiled_infeasible_reason(float(info[0]), why)
         return self._result(cert, Status.INFEASIBLE, iters + int(info[2]), t0, reason)
 
     def _farkas_margin(self, c: np.ndarray, v1: np.ndarray, viol: np.ndarray) -> float:
@@ -423,7 +427,8 @@ class QPSolver:
 
     def _phase1_point(self, log: list[str]) -> np.ndarray | None:
         """A least-violating point ``v`` (rows' units): ``min ||sigma||^2`` over ``G z - sigma
-        <= h`` within the bounds, by a persistent backend of this filter's kind."""
+        <= h`` within the bounds, by a persistent backend of this filter's kind (DAQP for one that
+        needs a definite Hessian)."""
         cn = self.canon
         nz, nr = cn.nz, cn.nr
         if self._phase1 is None:
@@ -431,8 +436,12 @@ class QPSolver:
 
             H1 = np.zeros((nz + nr, nz + nr))
             H1[nz:, nz:] = np.eye(nr)
+            # phase 1's Hessian is singular: a backend that needs a definite one hands phase 1
+            # to DAQP (a dependency), at its defaults
+            definite = registry.info(self.name).definite
+            name, opts = ("daqp", None) if definite else (self.name, self._options)
             try:
-                self._phase1 = make(self.name, H1, nr, self._options)
+                self._phase1 = make(name, H1, nr, opts)
             except (ValueError, SolverError) as exc:  # this backend cannot: the reference can
                 log.append(f"no phase-1 backend ({type(exc).__name__}: {exc})")
                 self._phase1 = False
@@ -513,11 +522,13 @@ class QPSolver:
         res.solve_time = seconds
         return res
 
-    def compiled_infeasible_reason(self, margin: float) -> str:
-        """The reason of an INFEASIBLE step certified by the compiled least-violation link."""
+    def compiled_infeasible_reason(self, margin: float, why: str = "") -> str:
+        """The reason of an INFEASIBLE step certified by the compiled least-violation link
+        (``why``: what sent the step there, by default the solver's claim)."""
+        why = why or f"{self.name}: claims infeasible ('infeasible (no step)')"
         return (
-            f"{self.name}: claims infeasible ('infeasible (no step)'); infeasible: the least "
-            f"violation has a Farkas certificate (margin {margin:.3g} of its terms)"
+            f"{why}; infeasible: the least violation has a Farkas certificate (margin "
+            f"{margin:.3g} of its terms)"
         )
 
     def _result(
