@@ -253,12 +253,10 @@ def infeasible_step(
         return NOT_LEAST
 
     # --- 2. the certificate, in the rows' units -------------------------------------------
-    s = scalars[0]
-    for j in range(m):
-        d = x1[j] * s
-        if whiten:
-            d *= Dinv[j]
-        v0[j] = min(max(kb[j] + d, lo[j]), hi[j])
+    if not kernels.original(x1[:nz], kb, x1[nz:nz], Dinv, scalars, whiten, v0):
+        return NO_SOLVE
+    for j in range(m):  # within the bounds exactly (the map back can round a bound's value)
+        v0[j] = min(max(v0[j], lo[j]), hi[j])
     eps = 2.220446049250313e-16
     ns = 0
     for i in range(nr):
