@@ -50,6 +50,8 @@ from .rows import CompiledRows, nominal_exprs
 
 _F64 = np.dtype(np.float64)
 _EMPTY = np.zeros(0)  # an absent run-time argument of the compiled step (size 0: immutable)
+_NOMINAL = 0  # cbfkit.filter.qpstep.NOMINAL (qpstep imports numba: imported with the filter)
+_new_result = tuple.__new__  # a FilterResult from a tuple, without the NamedTuple's __new__
 
 __all__ = ["FilterResult", "SafetyFilter", "Status"]
 
@@ -192,6 +194,7 @@ class SafetyFilter:
             if self._plain.solves:
                 self._one_call = self._plain
                 self._solve_step = qpstep.solve_step
+                self._names_of: dict[bytes, tuple[str, ...]] = {}
         self._cse = cse  # the fused observed step (fastpath.observed_step) compiles alike
         self._fused = (
             self._float_path
@@ -218,6 +221,21 @@ class SafetyFilter:
         self._no_slack.flags.writeable = False  # shared by every result without slack
         self._no_clf = np.zeros(0)
         self._no_clf.flags.writeable = False
+        if self._one_call is not None:
+            one = self._one_call
+            self._one_call_parts = (
+                self._solve_step,
+                one.args,
+                self._rows.k,
+                self._rows.psi,
+                one.v,
+                one._act,
+                one._wo,
+                one.CERTIFIED,
+                one.INFEASIBLE,
+                self._no_slack,
+                self._no_clf,
+            )
 
     def _check_disturbance_order(self) -> None:
         if self.disturbance is None:
@@ -594,50 +612,71 @@ class SafetyFilter:
             kin = u_nominal
         else:
             return None
-        one = self._one_call
-        code = self._solve_step(x, kin, _EMPTY, _EMPTY, *one.args)
-        if one.CERTIFIED <= code < one.INFEASIBLE:
-            names = self._constraint_names
-            return FilterResult(
-                one.v.copy(),
-                self._rows.k.copy() if kin is _EMPTY else kin.copy(),
-                Status.FILTERED,
-                tuple([names[i] for i in one._act[: code - one.CERTIFIED].tolist()]),
-                self._no_slack,
-                self._rows.psi.copy(),
-                time.perf_counter() - t0,
-                int(one._wo[9]),
-                "",
-                self._no_clf,
+        # one tuple of what a step reads (attribute lookups cost as much as the arithmetic)
+        step, args, k_buf, psi_buf, v, act, wo, certified, infeasible, no_slack, no_clf = (
+            self._one_call_parts
+        )
+        code = step(x, kin, _EMPTY, _EMPTY, *args)
+        if certified <= code < infeasible:
+            return _new_result(
+                FilterResult,
+                (
+                    v.copy(),
+                    k_buf.copy() if kin is _EMPTY else kin.copy(),
+                    Status.FILTERED,
+                    self._active_names(act[: code - certified]),
+                    no_slack,
+                    psi_buf.copy(),
+                    time.perf_counter() - t0,
+                    int(wo[9]),
+                    "",
+                    no_clf,
+                ),
             )
-        if code >= one.INFEASIBLE and self.on_infeasible == "status":
-            names = self._constraint_names
-            res = one.result(code, 0.0)
+        if code == _NOMINAL:
+            kv = k_buf.copy() if kin is _EMPTY else kin.copy()
+            return _new_result(
+                FilterResult,
+                (
+                    kv,
+                    kv.copy(),
+                    Status.NOMINAL,
+                    (),
+                    no_slack,
+                    psi_buf.copy(),
+                    time.perf_counter() - t0,
+                    0,
+                    "",
+                    no_clf,
+                ),
+            )
+        if code >= infeasible and self.on_infeasible == "status":
+            res = self._one_call.result(code, 0.0)
             return FilterResult(
                 res.u,
-                self._rows.k.copy() if kin is _EMPTY else kin.copy(),
+                k_buf.copy() if kin is _EMPTY else kin.copy(),
                 Status.INFEASIBLE,
-                tuple([names[i] for i in res.active]),
-                self._no_slack,
-                self._rows.psi.copy(),
+                self._active_names(act[: code - infeasible]),
+                no_slack,
+                psi_buf.copy(),
                 time.perf_counter() - t0,
                 res.iterations,
                 res.reason,
-                self._no_clf,
-            )
-        if code == one.NOMINAL:
-            kv = self._rows.k.copy() if kin is _EMPTY else kin.copy()
-            return FilterResult(
-                kv,
-                kv.copy(),
-                Status.NOMINAL,
-                (),
-                self._no_slack,
-                self._rows.psi.copy(),
-                time.perf_counter() - t0,
-                clf_slack=self._no_clf,
+                no_clf,
             )
         return None
+
+    def _active_names(self, act: np.ndarray) -> tuple[str, ...]:
+        """The names of the active constraints ``act`` (encoded as in ``QPResult.active``),
+        remembered per active set (a filter meets few)."""
+        key = act.tobytes()
+        names = self._names_of.get(key)
+        if names is None:
+            all_names = self._constraint_names
+            names = tuple([all_names[i] for i in act.tolist()])
+            if len(self._names_of) < 4096:
+                self._names_of[key] = names
+        return names
 
     def __call__(
         self,
