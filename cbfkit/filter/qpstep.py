@@ -154,7 +154,7 @@ INT_FIELDS = (
     "lviw",
 )
 #: The float fields of its packed ``fp``, in order (``cap``: one entry).
-FLOAT_FIELDS = ("cf", "J0", "kc", "E", "cap", "lo", "hi")
+FLOAT_FIELDS = ("cf", "J0", "kc", "E", "cap", "lo", "hi", "H")
 
 
 def pack_fields(arrays: list[np.ndarray], dtype: type) -> tuple[np.ndarray, list[slice]]:
@@ -277,6 +277,7 @@ def solve_step(
             scalars,
             whiten,
             J0m,
+            fp[int(fp[14]) : int(fp[15])].reshape((nz, nz)),
             k,
             A,
             c_out,
@@ -378,7 +379,16 @@ class PlainStep:
             ]
             ip, isl = pack_fields([np.asarray(a, dtype=np.int64) for a in ints], np.int64)
             K = solver.kkt
-            floats = [canon._cf, backend.J0, K._kc, solver._E, np.array([H_CAP]), K.lo, K.hi]
+            floats = [
+                canon._cf,
+                backend.J0,
+                K._kc,
+                solver._E,
+                np.array([H_CAP]),
+                K.lo,
+                K.hi,
+                canon.H,
+            ]
             fp, _ = pack_fields([np.asarray(a, dtype=np.float64) for a in floats], np.float64)
             self._wo = ip[isl[INT_FIELDS.index("wo")]]
             self._act = ip[isl[INT_FIELDS.index("act")]]

@@ -16,7 +16,9 @@ auxiliary columns, :func:`infeasible_step` does the whole link in one compiled c
    ``y`` is first projected onto the combinations that leave it at zero. The step is INFEASIBLE
    only when the margin of that certificate exceeds ``LV_RTOL`` of its terms.
 3. **Answer.** Each row relaxed by exactly its violation, the least-violating point is polished
-   and certified as the optimum of the relaxed QP (:func:`cbfkit.qp.kernels.certify_into`).
+   and certified as the optimum of the relaxed QP (:func:`cbfkit.qp.kernels.certify_into`);
+   where the polish cannot decide (more relaxed rows than inputs), the priced QP's own row
+   multipliers, which are the relaxed QP's, certify it by its stationarity.
 
 Any step that does not pass a check returns a failure code, and the pipeline's general chain
 (which decides every case, more slowly) takes the step: this link only ever returns what the
@@ -33,10 +35,13 @@ import numpy as np
 from . import kernels
 from .backends.goldfarb_idnani import gi_solve
 
-__all__ = ["LSQ_RTOL", "LV_RTOL", "infeasible_step", "scratch"]
+__all__ = ["FEAS_RTOL", "LSQ_RTOL", "LV_RTOL", "infeasible_step", "scratch"]
 
 #: The least-squares optimality conditions hold to this fraction of each column's terms.
 LSQ_RTOL = 1e-9
+#: The relaxed rows hold at the answer to this fraction of their terms (as in
+#: :mod:`cbfkit.qp.verify`).
+FEAS_RTOL = 1e-9
 #: The Farkas margin above which the step is certified INFEASIBLE here (the pipeline looks for
 #: a feasible optimum below it).
 LV_RTOL = 1e-6
@@ -109,6 +114,7 @@ def infeasible_step(
     scalars: np.ndarray,
     whiten: bool,
     J0: np.ndarray,
+    H: np.ndarray,
     k: np.ndarray,
     A: np.ndarray,
     c: np.ndarray,
@@ -124,7 +130,8 @@ def infeasible_step(
 ) -> int:
     """The least-violation link (module docstring) of the canonical step ``q, G, h`` (``h``
     uncapped), ``lb, ub``, with row norms ``n``, centre ``kb``, ``Dinv`` and ``scalars`` of
-    :class:`~cbfkit.qp.canonical.Canonical`, ``J0 = L^-T`` of its Hessian; ``k, A, c, lo, hi``
+    :class:`~cbfkit.qp.canonical.Canonical`, its Hessian ``H = L L^T`` and ``J0 = L^-T``; ``k,
+    A, c, lo, hi``
     the step in the rows' units (no auxiliary columns); ``kc, dims`` the certificate's data.
 
     Writes the certified answer into ``v`` and ``act`` and ``[margin, rho, iterations]`` into
@@ -337,6 +344,46 @@ def infeasible_step(
     for i in range(nr):
         c2[i] = c[i] + viol[i]
     count = kernels.certify_into(k, A, c2, v0, kc, dims, v, act, cfs, cins)
-    if count < 0:
-        return NOT_CERTIFIED
+    if count >= 0:
+        return count
+    # a degenerate relaxed optimum (more relaxed rows than inputs: the polish cannot pick their
+    # multipliers): the priced QP's own row multipliers y1 are the relaxed QP's at x1, and its
+    # stationarity, each entry against its own terms, certifies that optimum
+    for i in range(nr):
+        if not y1[i] >= 0.0:
+            return NOT_CERTIFIED
+    for j in range(nz):
+        g, size = q[j], abs(q[j])
+        for jl in range(nz):
+            g += H[j, jl] * x1[jl]
+            size += abs(H[j, jl] * x1[jl])
+        for i in range(nr):
+            g += G[i, j] * y1[i]
+            size += abs(G[i, j]) * y1[i]
+        tol = LSQ_RTOL * size
+        at_lo, at_hi = x1[j] <= lb[j], x1[j] >= ub[j]
+        if (at_hi and not at_lo and g > tol) or (at_lo and not at_hi and g < -tol):
+            return NOT_CERTIFIED
+        if not at_lo and not at_hi and abs(g) > tol:
+            return NOT_CERTIFIED
+    for i in range(nr):  # the relaxed rows hold at v0, in the rows' units
+        r = c2[i]
+        sc = abs(c2[i])
+        for j in range(m):
+            r += A[i, j] * v0[j]
+            sc += abs(A[i, j] * v0[j])
+        if r < -FEAS_RTOL * sc:
+            return NOT_CERTIFIED
+    count = 0
+    for i in range(nr):
+        if y1[i] > 0.0:
+            act[count] = i
+            count += 1
+    for side in range(2):
+        for j in range(m):
+            if (side == 0 and x1[j] <= lb[j]) or (side == 1 and x1[j] >= ub[j]):
+                act[count] = nr + side * m + j
+                count += 1
+    for j in range(m):
+        v[j] = v0[j]
     return count

@@ -256,6 +256,7 @@ class QPSolver:
             cn.scalars,
             cn.whiten,
             J0,
+            cn.H,
             k,
             A,
             c,
