@@ -289,3 +289,16 @@ def test_violated_void_row_is_certified_infeasible():
         assert res.status is cbfkit.Status.INFEASIBLE, (solver, res)
         assert "Farkas certificate (margin 1 of its terms)" in res.message
         np.testing.assert_allclose(res.u, [-3.0, -3.0])  # the nominal meets the movable rows
+
+
+def test_least_violating_point_on_a_bound_the_priced_point_only_nears():
+    """Long profile (solve_batch): u >= 2 with u <= 0.5 and k = -1.5e10, no lower bound. The
+    priced QP's point stays 2e-9 inside the bound (canonical units), and the map back from the
+    centre at -1.5e10 rounded it to 0.49999809: not least-violating by 2.5e-6 relative."""
+    from qp_cases import make_case, problems, reference
+
+    case = make_case([[1.0]], [-2.0], [-1.5e10], lo=-np.inf, hi=0.5)
+    res = case.filter("goldfarb_idnani").solve(case.state())
+    assert res.status is cbfkit.Status.INFEASIBLE
+    assert res.u.tolist() == [0.5]
+    assert problems(case, res, reference(case)) == []

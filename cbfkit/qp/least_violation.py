@@ -102,6 +102,46 @@ def _farkas(
 
 
 @_jit
+def _lsq_need(
+    G: np.ndarray,
+    h: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    x: np.ndarray,
+    e: np.ndarray,
+    nz: int,
+    nr: int,
+) -> float:
+    """How far ``x`` is from the least-squares optimality conditions of ``min sum_i max(0,
+    G_i x - h_i)^2`` over ``lb <= x <= ub``: the worst ratio of a column's gradient (with its
+    sign at a bound) to ``LSQ_RTOL`` of its terms; ``<= 1`` when they hold. Writes the
+    violations into ``e``."""
+    for i in range(nr):
+        r = -h[i]
+        for j in range(nz):
+            r += G[i, j] * x[j]
+        e[i] = max(r, 0.0)
+    need = 0.0
+    for j in range(nz):
+        g, tol = 0.0, 0.0
+        for i in range(nr):
+            g += G[i, j] * e[i]
+            tol += abs(G[i, j]) * e[i]
+        tol *= LSQ_RTOL
+        at_lo, at_hi = x[j] <= lb[j], x[j] >= ub[j]
+        bad = 0.0
+        if not at_lo and not at_hi:
+            bad = abs(g)
+        elif at_lo and not at_hi and g < 0.0:
+            bad = -g
+        elif at_hi and not at_lo and g > 0.0:
+            bad = g
+        if bad > tol:
+            need = max(need, bad / max(tol, 1e-300))
+    return need
+
+
+@_jit
 def infeasible_step(
     q: np.ndarray,
     G: np.ndarray,
@@ -224,30 +264,21 @@ def infeasible_step(
             return NO_SOLVE
         its += it
         for j in range(nz):
-            x1[j] = min(max(x1[j], lb[j]), ub[j])
-        for i in range(nr):
-            r = -h[i]
+            a[j] = x1[j]  # the priced point (scratch until step 2)
+        # as solved (a bound the solve made active holds to rounding: exactly), then with the
+        # bounds the priced point approaches (within about |q| / rho) taken as reached: the
+        # least-squares point may sit on a bound that the priced one only nears
+        for variant in range(2):
+            near = 1e-12 if variant == 0 else 1e2 * qn / rho
             for j in range(nz):
-                r += G[i, j] * x1[j]
-            e[i] = max(r, 0.0)
-        # the least-squares optimality conditions, each column against its own terms
-        need = 1.0
-        for j in range(nz):
-            g, tol = 0.0, 0.0
-            for i in range(nr):
-                g += G[i, j] * e[i]
-                tol += abs(G[i, j]) * e[i]
-            tol *= LSQ_RTOL
-            at_lo, at_hi = x1[j] <= lb[j], x1[j] >= ub[j]
-            bad = 0.0
-            if not at_lo and not at_hi:
-                bad = abs(g)
-            elif at_lo and not at_hi and g < 0.0:
-                bad = -g
-            elif at_hi and not at_lo and g > 0.0:
-                bad = g
-            if bad > tol:
-                need = max(need, bad / max(tol, 1e-300))
+                x1[j] = a[j]
+                if x1[j] >= ub[j] - near * max(1.0, abs(ub[j])):
+                    x1[j] = ub[j]
+                elif x1[j] <= lb[j] + near * max(1.0, abs(lb[j])):
+                    x1[j] = lb[j]
+            need = _lsq_need(G, h, lb, ub, x1, e, nz, nr)
+            if need <= 1.0:
+                break
         if need <= 1.0:
             least = True
             break
@@ -262,7 +293,11 @@ def infeasible_step(
     # --- 2. the certificate, in the rows' units -------------------------------------------
     if not kernels.original(x1[:nz], kb, x1[nz:nz], Dinv, scalars, whiten, v0):
         return NO_SOLVE
-    for j in range(m):  # within the bounds exactly (the map back can round a bound's value)
+    for j in range(m):  # at the bounds exactly (the map back from a far centre rounds them)
+        if x1[j] <= lb[j]:
+            v0[j] = lo[j]
+        elif x1[j] >= ub[j]:
+            v0[j] = hi[j]
         v0[j] = min(max(v0[j], lo[j]), hi[j])
     eps = 2.220446049250313e-16
     ns = 0
@@ -280,6 +315,20 @@ def infeasible_step(
             ns += 1
     if ns == 0:
         return NO_CERTIFICATE
+    # least-violating in the rows' own units too (the map back from a centre far from the
+    # answer can cost the point digits that the canonical test cannot see)
+    for j in range(m):
+        g, size = 0.0, 0.0
+        for w in range(ns):
+            i = S[w]
+            g += A[i, j] * y[i]
+            size += abs(A[i, j]) * y[i]
+        tol = LSQ_RTOL * size
+        at_lo, at_hi = v0[j] <= lo[j], v0[j] >= hi[j]
+        if (at_lo and not at_hi and g > tol) or (at_hi and not at_lo and g < -tol):
+            return NOT_LEAST
+        if not at_lo and not at_hi and abs(g) > tol:
+            return NOT_LEAST
     margin = _farkas(A, c, lo, hi, y, 1e-9)
     # columns the combination must leave at zero: no bound on its side, or rounding-sized
     nzc = 0
