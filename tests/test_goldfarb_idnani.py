@@ -302,3 +302,23 @@ def test_least_violating_point_on_a_bound_the_priced_point_only_nears():
     assert res.status is cbfkit.Status.INFEASIBLE
     assert res.u.tolist() == [0.5]
     assert problems(case, res, reference(case)) == []
+
+
+def test_void_row_beside_rows_the_least_squares_point_meets():
+    """Long profile (solve_batch): 0 >= 1 beside two rows the nominal violates but an input
+    meets. The priced QP leaves those rows violated by O(|q| / rho); the link re-solves the QP
+    with only the violations beyond that resolution relaxed and certifies the void row's
+    contradiction in the same call."""
+    from qp_cases import make_case, problems, reference
+
+    case = make_case(
+        [[1.7e-6, 1.7e-6], [1.7e-3, 1.7e-3], [0.0, 0.0], [0.0, 0.0]],
+        [-1e-6, 2999.999, 1.0, -1.0],
+        [-2.0, 1.0],
+    )
+    flt = case.build("goldfarb_idnani")
+    res = flt.solve(case.state())
+    assert res.status is cbfkit.Status.INFEASIBLE
+    assert problems(case, res, reference(case)) == []
+    # the compiled link decided it (a fresh filter: its price was 0 before)
+    assert flt._solver._lv[3][1] > 0.0

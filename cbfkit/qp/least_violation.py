@@ -268,10 +268,20 @@ def infeasible_step(
         # as solved (a bound the solve made active holds to rounding: exactly), then with the
         # bounds the priced point approaches (within about |q| / rho) taken as reached: the
         # least-squares point may sit on a bound that the priced one only nears
-        for variant in range(2):
-            near = 1e-12 if variant == 0 else 1e2 * qn / rho
+        # and last, the QP with each row relaxed by the priced point's violation, where that
+        # violation is beyond the price's resolution (a row the least-squares point meets
+        # comes out violated by O(|q| / rho): met exactly here)
+        for variant in range(3):
+            near = 1e-12 if variant != 1 else 1e2 * qn / rho
             for j in range(nz):
                 x1[j] = a[j]
+            if variant == 2:
+                need = _lsq_need(G, h, lb, ub, x1, e, nz, nr)  # e at the priced point
+                for i in range(nr):
+                    viol[i] = h[i] + (e[i] if e[i] > 1e3 * qn / rho * max(1.0, abs(h[i])) else 0.0)
+                if gi_solve(J0, q, G, viol, lb, ub, 10 * (nr + 2 * n1) + 10, x1, y1, gfs, giw) < 0:
+                    break
+            for j in range(nz):
                 if x1[j] >= ub[j] - near * max(1.0, abs(ub[j])):
                     x1[j] = ub[j]
                 elif x1[j] <= lb[j] + near * max(1.0, abs(lb[j])):
@@ -428,9 +438,9 @@ def infeasible_step(
         if y1[i] > 0.0:
             act[count] = i
             count += 1
-    for side in range(2):
+    for side in range(2):  # a fixed input (lb == ub) is listed once, at its lower bound
         for j in range(m):
-            if (side == 0 and x1[j] <= lb[j]) or (side == 1 and x1[j] >= ub[j]):
+            if (side == 0 and x1[j] <= lb[j]) or (side == 1 and x1[j] >= ub[j] > lb[j]):
                 act[count] = nr + side * m + j
                 count += 1
     for j in range(m):
