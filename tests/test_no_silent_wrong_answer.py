@@ -424,6 +424,52 @@ def test_item9_no_failed_on_a_feasible_qp(solver):
     assert solve_case(case, solver).status is not Status.FAILED
 
 
+# A feasible QP found FAILED by OSQP on a filter used for ~200 earlier steps: rows 0, 1 and 3
+# are parallel (r1 = 1000 r0 - 3, r3 = -r0 + 0.0032: a slab 2e-4 wide), the nominal is 1e10
+# away. Its phase-1 answer (a warm phase-1 backend) was the far feasible point _FAR_V, and the
+# exact active-set iteration of the last links failed from it and from the projected nominal.
+_SLAB = make_case(
+    [[3, 0.5, -1], [3000, 500, -1000], [3, -1, -1], [-3, -0.5, 1]],
+    [-0.25, -253, -3, 0.2532015621187164],
+    [-2e10, 5e9, 3e9],
+    P=np.diag([1e-3, 1e3, 1e-3]),
+    lo=[-1, -INF, -0.5],
+    hi=[INF, 0.5, INF],
+)
+_FAR_V = [900000077.3076198, -515.5444737153393, 2699999973.8974557]
+
+
+@pytest.mark.parametrize("start", ["far feasible point", "projected nominal"])
+def test_item9_exact_iteration_converges_beside_parallel_rows(start):
+    """``KKT.certify`` reaches the exact optimum from a far (relatively) feasible point and
+    from the nominal projected onto the bounds: parallel rows with other offsets in its working
+    set (only one of them can be imposed) stalled it, or let a step cross them unchecked."""
+    from cbfkit.qp.verify import KKT
+
+    case = _SLAB
+    ref = reference(case)
+    assert ref.feasible
+    m = case.m
+    none = np.zeros(0)
+    kkt = KKT(case.P, case.lo, case.hi, np.zeros((case.nb, 0)), none, none, none)
+    v0 = np.array(_FAR_V) if start == "far feasible point" else np.clip(case.k, case.lo, case.hi)
+    cert = kkt.certify(case.k, case.A, case.c, v0)
+    assert cert is not None
+    assert cert.v.shape == (m,)
+    np.testing.assert_allclose(cert.v, ref.u, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("solver", QP_BACKENDS)
+def test_item9_no_failed_whatever_the_phase1_point(monkeypatch, solver):
+    """The verified answer does not depend on the least-violation backend's history: with the
+    far feasible phase-1 point of the used OSQP filter, every backend still finds the optimum."""
+    case = _SLAB
+    flt = case.build(solver)
+    qps = flt._solver
+    monkeypatch.setattr(qps, "_phase1_point", lambda log: np.array(_FAR_V))
+    _assert_right(case, flt.solve(case.state()))
+
+
 # --- time limits --------------------------------------------------------------------------------
 
 

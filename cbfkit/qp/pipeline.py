@@ -50,6 +50,7 @@ from .verify import (
     ROUND_RTOL,
     Certified,
     farkas_margin,
+    least_violation_lsq,
     row_scale,
     rows_hold,
 )
@@ -525,48 +526,3 @@ def lsq_optimal(
         or np.any(g[at_lo & ~at_hi] < -tol[at_lo & ~at_hi])
         or np.any(g[at_hi & ~at_lo] > tol[at_hi & ~at_lo])
     )
-
-
-def least_violation_lsq(
-    M: np.ndarray, c: np.ndarray, n: np.ndarray, lo: np.ndarray, hi: np.ndarray
-) -> np.ndarray | None:
-    """A minimiser ``v`` of ``sum_i (max(0, -(M_i v + c_i)) / n_i)^2`` over ``lo <= v <= hi``.
-
-    With a slack ``p_i >= 0`` per row it is the bounded linear least squares
-    ``min sum_i ((M_i v + c_i) / n_i - p_i)^2`` (at its optimum ``p_i`` closes every satisfied
-    row and is 0 on the violated ones), solved by the bounded-variable active-set method
-    (BVLS, scipy), which ends with an exact (minimum-norm) least-squares solve on its free set:
-    the point nearest the origin, whose rows have the smallest terms. The columns are
-    equilibrated; variables fixed by ``lo == hi`` are eliminated first.
-
-    Args:
-        M: Rows, shape (nr, nv). c: offsets, shape (nr,). n: row weights, shape (nr,), > 0.
-        lo, hi: Bounds of v, shape (nv,) (``-inf`` / ``inf`` allowed).
-
-    Returns:
-        ``v`` of shape (nv,) within the bounds, or None when BVLS did not converge.
-    """
-    from scipy.optimize import lsq_linear
-
-    nr, nv = M.shape
-    fixed = lo >= hi
-    F = np.flatnonzero(~fixed)
-    v = np.where(fixed, lo, 0.0)
-    Mn = M / n[:, None]
-    b = -c / n
-    if fixed.any():
-        b = b - Mn[:, fixed] @ lo[fixed]
-    col = np.linalg.norm(Mn[:, F], axis=0)
-    S = np.where(col > 0.0, 1.0 / np.where(col > 0.0, col, 1.0), 1.0)
-    B = np.hstack([Mn[:, F] * S, -np.eye(nr)])
-    xlo = np.concatenate([lo[F] / S, np.zeros(nr)])
-    xhi = np.concatenate([hi[F] / S, np.full(nr, np.inf)])
-    try:
-        res = lsq_linear(B, b, bounds=(xlo, xhi), method="bvls", tol=1e-13, max_iter=50 * (nv + nr))
-    except (ValueError, np.linalg.LinAlgError):
-        return None
-    x = np.asarray(res.x, dtype=np.float64)
-    if res.status < 1 or not np.all(np.isfinite(x)):
-        return None
-    v[F] = np.minimum(np.maximum(x[: F.size] * S, lo[F]), hi[F])
-    return v

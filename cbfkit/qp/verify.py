@@ -19,7 +19,15 @@ These are the KKT conditions of a convex QP, so the point is its optimum. A wron
 (a scaled, stale or inaccurate answer) is repaired by adding the most violated row or dropping
 the most negative multiplier, a few times; from a feasible candidate (e.g. the least-violating
 point, which satisfies the relaxed rows of the least-violation phase) the repair is a primal
-active-set method, whose every step stays feasible. Each equality solve is centred on the
+active-set method, whose every step stays feasible. Of linearly dependent rows in the working
+set (parallel rows with other offsets, a thin slab) only one can be held: the row that blocks a
+step, or is the most violated, is imposed in place of the one it depends on, and the others
+stay in the step's ratio test. A start feasible only relative to far terms (a row violated by 3
+in terms of 5e9) can leave a row violated once the iterate is small: the iteration then looks
+for a feasible point again, and a search that stalls (rows that contradict given the bounds
+held so far) restarts once, as a primal method, from the exact least-violating point
+(:func:`least_violation_lsq`, feasible whenever the QP is), so the result does not depend on
+where the candidate came from. Each equality solve is centred on the
 current iterate and, when the step is much longer than the answer (from the unconstrained
 optimum of a huge nominal), refined centred on the answer (up to three times), so no digit of
 a small answer is lost to a far centre. If the repair does not converge, :func:`certify`
@@ -47,6 +55,7 @@ __all__ = [
     "Certified",
     "farkas_margin",
     "infeasibility_certified",
+    "least_violation_lsq",
     "row_scale",
     "rows_hold",
 ]
@@ -214,18 +223,20 @@ class KKT:
         M[:, :m] = A
         f[:m] = -self.P2 @ k
         v = np.minimum(np.maximum(v0, lo), hi)
-        r = M @ v + c
-        sc = row_scale(M, c, v)
-        W = [int(i) for i in np.flatnonzero(r <= ACTIVE_RTOL * sc)]
-        vs = ACTIVE_RTOL * np.abs(v)
-        vs = np.maximum(vs, 1e-300)
-        Bl = [int(j) for j in np.flatnonzero(v - lo <= vs)]
-        Bu = [int(j) for j in np.flatnonzero(hi - v <= vs) if j not in Bl]
+        W, Bl, Bu, feasible = self._working_set(v, c)
         v_in = v.copy()
-        # whether v is a feasible iterate: then the iteration is a primal active-set method
-        # (every step stays feasible, so it cannot wander off), else it first looks for a
-        # feasible point by adding the most violated constraint
-        feasible = bool(np.min(r / np.maximum(sc, 1e-300), initial=0.0) >= -FEAS_RTOL)
+        # feasible: the iteration is a primal active-set method (every step stays feasible,
+        # so it cannot wander off); else it first looks for a feasible point by adding the
+        # most violated constraint. The row ``lead`` must be imposed at the next solve (it
+        # just blocked a step, or is the worst violated): when it is parallel to (or a
+        # combination of) rows of W, it replaces one of them instead of being dropped as
+        # dependent. A row that needs replacing twice means the search for a feasible point
+        # is stalled (rows that contradict given the bounds held so far): it restarts once
+        # from the exact least-violating point (:func:`least_violation_lsq`), feasible when
+        # the QP is, as a primal method
+        lead = -1
+        swapped: set[int] = set()
+        restarted = False
         for it in range(self.maxit):
             # a zero-weight column none of whose rows is in the working set is pinned at its
             # lower bound for this solve only: once one of its rows enters, the row sets it
@@ -234,10 +245,11 @@ class KKT:
                 for j, rows in self._linear
                 if j not in Bl and j not in Bu and not any(i in W for i in rows)
             ]
-            sol = self._solve_eq(c, W, Bl + pins, Bu, v)
+            sol = self._solve_eq(c, W, Bl + pins, Bu, v, lead)
             if sol is None:
                 return self._candidate(v_in, c)
-            v_eq, lam, g, _eq = sol
+            v_eq, lam, g, imp = sol
+            lead = -1
             if feasible:
                 # a primal active-set step: move toward v_eq as far as feasibility allows
                 p = v_eq - v
@@ -245,7 +257,7 @@ class KKT:
                 r = M @ v + c
                 alpha, block = 1.0, None
                 for i in np.flatnonzero(Mp < 0.0):
-                    if i in W:
+                    if i in imp:  # a row of W dropped as dependent is not held: it may block
                         continue
                     a_i = max(r[i], 0.0) / -Mp[i]
                     if a_i < alpha:
@@ -265,7 +277,9 @@ class KKT:
                     v = v + alpha * p
                     kind, idx = block
                     if kind == "row":
-                        W.append(idx)
+                        if idx not in W:
+                            W.append(idx)
+                        lead = idx
                     elif kind == "lo":
                         v[idx] = lo[idx]
                         Bl.append(idx)
@@ -277,7 +291,7 @@ class KKT:
             else:
                 v = v_eq
                 vio_row, worst, vio_lo, jl, vio_hi, ju = self._worst(v, c)
-                if vio_row > FEAS_RTOL and worst in W and vio_row >= max(vio_lo, vio_hi):
+                if vio_row > FEAS_RTOL and worst in imp and vio_row >= max(vio_lo, vio_hi):
                     # a row the solve imposed is left violated: the rounding of a step from a
                     # far centre (a row through the origin is violated by any negative
                     # rounding). The same set solved centred on the origin is exact there
@@ -285,13 +299,25 @@ class KKT:
                     if sol0 is not None:
                         w0 = self._worst(sol0[0], c)
                         if max(w0[0], w0[2], w0[4]) <= FEAS_RTOL:
-                            v_eq, lam, g, _eq = sol0
+                            v_eq, lam, g, imp = sol0
                             v = v_eq
                             vio_row, worst, vio_lo, jl, vio_hi, ju = w0
                 if max(vio_row, vio_lo, vio_hi) > FEAS_RTOL:
+                    stalled = vio_row >= max(vio_lo, vio_hi) and worst in swapped
+                    if (stalled or it >= self.nr + self.nv) and not restarted:
+                        restarted = True
+                        vf = self._feasible_point(c)
+                        if vf is None:
+                            return self._candidate(v_in, c)
+                        v = vf
+                        W, Bl, Bu, feasible = self._working_set(v, c)
+                        continue
                     if vio_row >= max(vio_lo, vio_hi):
                         if worst not in W:
                             W.append(worst)
+                        elif worst not in imp:
+                            swapped.add(worst)
+                        lead = worst  # imposed next, even if W holds a row it depends on
                         fixed = Bl + Bu
                         if len(fixed) == self.nv:  # nothing free to move: release one variable
                             jr = max(fixed, key=lambda i: abs(M[worst, i]))
@@ -306,7 +332,12 @@ class KKT:
             r = M @ v + c
             sc = row_scale(M, c, v)
             if float(np.min(r / np.maximum(sc, 1e-300), initial=0.0)) < -FEAS_RTOL:
-                return self._candidate(v_in, c)  # rounding drove an iterate out
+                # a primal step left a row violated: the start was feasible only relative to
+                # its far terms (a row violated by 3 in terms of 5e9 is violated beyond rounding
+                # once the iterate is O(1)), or a dependent row was not held. The iteration goes
+                # on from here by adding the most violated constraint
+                feasible = False
+                continue
             tol = self._dual_tol(v)
             cand: list[tuple[float, str, int]] = []
             if W:
@@ -350,6 +381,34 @@ class KKT:
                 return self._candidate(v_in, c)  # complementarity fails: the solve was not exact
             return Certified(v, self._encode(act, Bl, Bu), it)
         return self._candidate(v_in, c)
+
+    def _working_set(
+        self, v: np.ndarray, c: np.ndarray
+    ) -> tuple[list[int], list[int], list[int], bool]:
+        """The constraints active at ``v`` (rows within ``ACTIVE_RTOL`` of their terms,
+        variables at a bound) and whether ``v`` is feasible to ``FEAS_RTOL``."""
+        M, lo, hi = self.M, self.lo, self.hi
+        r = M @ v + c
+        sc = row_scale(M, c, v)
+        W = [int(i) for i in np.flatnonzero(r <= ACTIVE_RTOL * sc)]
+        vs = np.maximum(ACTIVE_RTOL * np.abs(v), 1e-300)
+        Bl = [int(j) for j in np.flatnonzero(v - lo <= vs)]
+        Bu = [int(j) for j in np.flatnonzero(hi - v <= vs) if j not in Bl]
+        feasible = bool(np.min(r / np.maximum(sc, 1e-300), initial=0.0) >= -FEAS_RTOL)
+        return W, Bl, Bu, feasible
+
+    def _feasible_point(self, c: np.ndarray) -> np.ndarray | None:
+        """A point within the bounds that meets every row to ``FEAS_RTOL`` (the exact
+        least-violating point of the rows), or None when the rows admit none."""
+        M = self.M
+        n = np.abs(M * self.S).max(axis=1)
+        v = least_violation_lsq(M, c, np.where(n > 0.0, n, 1.0), self.lo, self.hi)
+        if v is None or not np.all(np.isfinite(v)):
+            return None
+        r = M @ v + c
+        if float(np.min(r / np.maximum(row_scale(M, c, v), 1e-300), initial=0.0)) < -FEAS_RTOL:
+            return None
+        return v
 
     def certify_z(
         self, k: np.ndarray, A: np.ndarray, c: np.ndarray, z: np.ndarray, cn: Canonical
@@ -462,13 +521,21 @@ class KKT:
         return bool(res <= tol and np.all(np.abs(rho) <= 1e-9 * (own + np.abs(Jn) @ lam)))
 
     def _solve_eq(
-        self, c: np.ndarray, W: list[int], Bl: list[int], Bu: list[int], at: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool] | None:
+        self,
+        c: np.ndarray,
+        W: list[int],
+        Bl: list[int],
+        Bu: list[int],
+        at: np.ndarray,
+        lead: int = -1,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, set[int]] | None:
         """Solve the KKT system with rows ``W`` as equalities and bounds ``Bl``/``Bu`` fixed.
 
-        Returns ``(v, row multipliers (len(W),), gradient Q v + f - M_W^T lam, whether W was
-        imposed)`` or None. Linearly dependent rows of ``W`` are dropped (multiplier 0) and the
-        rest re-solved; with every variable fixed, ``W`` is not imposed (only checked).
+        Returns ``(v, row multipliers (len(W),), gradient Q v + f - M_W^T lam, the rows
+        imposed)`` or None. Linearly dependent rows of ``W`` are dropped (multiplier 0): the
+        row ``lead`` is kept first, then the rows in the order of their distance at ``at``
+        (the most violated first), so that of two parallel rows with different offsets the
+        binding one is imposed. With every variable fixed, ``W`` is not imposed (only checked).
         """
         nv = self.nv
         Q, f, M, S = self.Q, self.f, self.M, self.S
@@ -486,12 +553,20 @@ class KKT:
         nf = F.size
         Wa = np.array(W, dtype=np.intp)
         lam = np.zeros(len(W))
+        imposed: set[int] = set()
         if nf:
+            # centre on the current iterate ``at`` (its free entries): the equalities'
+            # right-hand side is then the iterate's residual, and no digit of the answer is
+            # lost to the size of the correction or of the nominal
+            vref = v.copy()
+            vref[F] = np.minimum(np.maximum(at[F], self.lo[F]), self.hi[F])
             MF = M[np.ix_(Wa, F)] * S[F] if W else np.zeros((0, nf))
             nrm = np.abs(MF).max(axis=1) if W else np.zeros(0)
             keep = np.flatnonzero(nrm > 0.0)  # a row no free variable moves: not imposed
-            if keep.size < len(W):
-                MF, nrm = MF[keep], nrm[keep]
+            if keep.size > 1:
+                dist = (c[Wa[keep]] + M[Wa[keep]] @ vref) / nrm[keep]
+                keep = keep[np.lexsort((dist, Wa[keep] != lead))]
+            MF, nrm = MF[keep], nrm[keep]
             MF /= nrm[:, None]
             if keep.size > 1:
                 ind = _independent(MF)
@@ -499,13 +574,9 @@ class KKT:
                     keep, MF, nrm = keep[ind], MF[ind], nrm[ind]
             R = 1.0 / nrm
             rows = Wa[keep] if W else Wa
+            imposed = set(rows.tolist())
             nw = rows.size
             SF = S[F]
-            # centre on the current iterate ``at`` (its free entries): the equalities'
-            # right-hand side is then the iterate's residual, and no digit of the answer is
-            # lost to the size of the correction or of the nominal
-            vref = v.copy()
-            vref[F] = np.minimum(np.maximum(at[F], self.lo[F]), self.hi[F])
             Qs = SF[:, None] * Q[np.ix_(F, F)] * SF[None, :]
             # null-space method: MF^T = [Y Z] [R_; 0]; a nominal's huge pull along the rows'
             # normals then never mixes into the step along the rows
@@ -546,7 +617,7 @@ class KKT:
         g = Q @ v + f
         if W:
             g -= M[Wa].T @ lam
-        return v, lam, g, bool(nf)
+        return v, lam, g, imposed
 
 
 def farkas_margin(
@@ -585,6 +656,51 @@ def infeasibility_certified(
     """Whether ``y >= 0`` proves that no ``v`` in ``[lo, hi]`` satisfies ``M v + c >= 0``
     (:func:`farkas_margin` with ``a`` zero within ``1e-12`` of ``|M|^T y``)."""
     return farkas_margin(M, c, lo, hi, y) > 0.0
+
+
+def least_violation_lsq(
+    M: np.ndarray, c: np.ndarray, n: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray | None:
+    """A minimiser ``v`` of ``sum_i (max(0, -(M_i v + c_i)) / n_i)^2`` over ``lo <= v <= hi``.
+
+    With a slack ``p_i >= 0`` per row it is the bounded linear least squares
+    ``min sum_i ((M_i v + c_i) / n_i - p_i)^2`` (at its optimum ``p_i`` closes every satisfied
+    row and is 0 on the violated ones), solved by the bounded-variable active-set method
+    (BVLS, scipy), which ends with an exact (minimum-norm) least-squares solve on its free set:
+    the point nearest the origin, whose rows have the smallest terms. The columns are
+    equilibrated; variables fixed by ``lo == hi`` are eliminated first.
+
+    Args:
+        M: Rows, shape (nr, nv). c: offsets, shape (nr,). n: row weights, shape (nr,), > 0.
+        lo, hi: Bounds of v, shape (nv,) (``-inf`` / ``inf`` allowed).
+
+    Returns:
+        ``v`` of shape (nv,) within the bounds, or None when BVLS did not converge.
+    """
+    from scipy.optimize import lsq_linear
+
+    nr, nv = M.shape
+    fixed = lo >= hi
+    F = np.flatnonzero(~fixed)
+    v = np.where(fixed, lo, 0.0)
+    Mn = M / n[:, None]
+    b = -c / n
+    if fixed.any():
+        b = b - Mn[:, fixed] @ lo[fixed]
+    col = np.linalg.norm(Mn[:, F], axis=0)
+    S = np.where(col > 0.0, 1.0 / np.where(col > 0.0, col, 1.0), 1.0)
+    B = np.hstack([Mn[:, F] * S, -np.eye(nr)])
+    xlo = np.concatenate([lo[F] / S, np.zeros(nr)])
+    xhi = np.concatenate([hi[F] / S, np.full(nr, np.inf)])
+    try:
+        res = lsq_linear(B, b, bounds=(xlo, xhi), method="bvls", tol=1e-13, max_iter=50 * (nv + nr))
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    x = np.asarray(res.x, dtype=np.float64)
+    if res.status < 1 or not np.all(np.isfinite(x)):
+        return None
+    v[F] = np.minimum(np.maximum(x[: F.size] * S, lo[F]), hi[F])
+    return v
 
 
 def _independent(A: np.ndarray) -> np.ndarray:
