@@ -238,13 +238,13 @@ class QPAnswer:
         return np.array([float(v) for v in self.z])
 
 
-def qp_exact(H, q, G, h, max_candidates: int = 400) -> QPAnswer | None:
+def qp_exact(H, q, G, h, max_candidates: int | None = 400) -> QPAnswer | None:
     """``min 0.5 z'Hz + q'z  s.t.  G z <= h``: the exact optimum, or None when no point is
     feasible (module docstring). ``H`` symmetric positive semidefinite.
 
     Every nonsingular active set is a candidate, most promising first (by its float KKT
-    defect); up to ``max_candidates`` are checked exactly, which covers every active set of the
-    sizes used in these tests.
+    defect); up to ``max_candidates`` (None: all) are checked exactly, which covers every
+    active set of the sizes used in these tests.
     """
     H, q, G, h = (np.asarray(v, dtype=float) for v in (H, q, G, h))
     nz, nc = H.shape[0], G.shape[0]
@@ -428,7 +428,9 @@ def least_violation(case: Case, rows=None) -> tuple[float, np.ndarray]:
     for _ in range(12):
         H[:m, :m] = 2 * delta * np.diag(D**2)
         q = np.concatenate([-2 * delta * D**2 * uc, np.zeros(nr)])
-        ans = qp_exact(H, q, G, h)
+        # every candidate: the float defects that order them mean little when delta is tiny
+        # beside a wide box (3e-22 beside bounds of 5e5), and the problem is always feasible
+        ans = qp_exact(H, q, G, h, max_candidates=None)
         assert ans is not None, "the least-violation problem is always feasible"
         u = ans.zf[:m]
         v = float(sum(t * t for t in ans.z[m:]))  # exact: at a 1e12 input the rows' rounding

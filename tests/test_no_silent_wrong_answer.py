@@ -470,6 +470,44 @@ def test_item9_no_failed_whatever_the_phase1_point(monkeypatch, solver):
     _assert_right(case, flt.solve(case.state()))
 
 
+# One row -3 u1 - 3 u2 + u3 + 1 >= 0, bounds (0.5, 5, 0.5), nominal (3e7, 3e7, -3e8): u3 sits at
+# its bound under a pull of 2 P_33 3e8, and u1 + u2 = 1/6 splits by the weights. The multipliers
+# were judged against the largest whitened gradient entry (u3's), so a wrong bound on u1, or a
+# backend's inexact split, passed as optimal: FILTERED answers off by up to 0.417 (osqp),
+# 8e-3 (piqp), 5e-5 (clarabel, also in solve_batch), 4e-5 (piqp).
+_SPLIT = ([[-3.0, -3.0, 1.0]], [1.0], [3e7, 3e7, -3e8], [-0.5, -5, -0.5], [0.5, 5, 0.5])
+
+
+@pytest.mark.parametrize("weight", [(1e-6, 1e-6, 1e6), (0.1, 0.1, 1.0), (1.0, 1.0, 1e-3)])
+@pytest.mark.parametrize("solver", QP_BACKENDS)
+def test_item4_optimality_judged_in_each_variables_own_terms(solver, weight):
+    """The optimum to 1e-6 whatever the other variables' pulls, by solve and solve_batch."""
+    A, c, k, lo, hi = _SPLIT
+    case = make_case(A, c, k, P=np.diag(weight), lo=lo, hi=hi)
+    ref = reference(case)
+    flt = case.build(solver)
+    _assert_right(case, flt.solve(case.state()), ref)
+    U, S = flt.solve_batch(np.stack([case.state(), case.state()]), return_status=True)
+    for u, s in zip(U, S, strict=True):
+        _assert_right(case, flt.solve(case.state())._replace(u=u, status=s), ref)
+
+
+def test_item4_compiled_certificate_refuses_a_wrong_bound():
+    """The candidate with u1 at its upper bound (the reduced gradient of u1 has the wrong sign,
+    by 1e-3 in whitened units, beside u3's 4e11) is not certified as it stands: the repair
+    reaches the optimum u = (1/12, 1/12, -0.5)."""
+    from cbfkit.qp.verify import KKT
+
+    A, c, k, lo, hi = _SPLIT
+    case = make_case(A, c, k, P=np.diag([1e-6, 1e-6, 1e6]), lo=lo, hi=hi)
+    none = np.zeros(0)
+    kkt = KKT(case.P, case.lo, case.hi, np.zeros((1, 0)), none, none, none)
+    cert = kkt.certify(case.k, case.A, case.c, np.array([0.5, -1 / 3, -0.5]))
+    assert cert is not None
+    np.testing.assert_allclose(cert.v, [1 / 12, 1 / 12, -0.5], rtol=0, atol=1e-8)
+    assert cert.active == (0, 1 + 2)  # the row and u3 at its lower bound (nr + j)
+
+
 # --- time limits --------------------------------------------------------------------------------
 
 

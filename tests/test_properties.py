@@ -386,6 +386,22 @@ REGRESSIONS = {
         9.5**2,  # (3 - 0.3 * 0.5) / ||A D^-1|| = 2.85 / 0.3
         [0.5],
     ),
+    # long profile, batch: the test's own reference failed (only the 400 most promising active
+    # sets were checked exactly, ordered by float defects that mean nothing beside a 3e-22
+    # regularisation). Rows on s = u1 + u2 + u3: s <= -4.0000001 (twice), s <= -100004, s >= 2;
+    # the least violation is at s = -50001 (2 * 50003^2 / 3 over the normalised rows), the QP's
+    # preferred point there u = k + t (1, 1, 1)
+    "nested-rows-1e7-beside-3e-5": (
+        make_case(
+            [[-3e7] * 3, [-3e7] * 3, [-3.0000000000000004e-05] * 3, [3e7] * 3],
+            [-120000003.0, -120000003.0, -3.00012, -60000003.0],
+            [-3.0, -3.0, -3.0],
+            lo=[-5e5] * 3,
+            hi=[0.5] * 3,
+        ),
+        2 * 50003.0**2 / 3,
+        [-16667.0] * 3,
+    ),
 }
 
 
@@ -430,6 +446,15 @@ FEASIBLE_REGRESSIONS = {
         make_case([[1.7], [1.7], [0.0]], [0.0, 0.0, 0.0], [-3000.0], P=[[100.0]]),
         [0.0],
         [0.0, 0.0, 0.0],
+    ),
+    # long profile, osqp, flaky (a used filter only): three copies of -3 s - 3 >= 0 and its
+    # opposite (s = u1 + u2 + u3 = -1 exactly), k = -3e8: u* = -1/3 each. The answer 4.5e-6 off
+    # along the rows' null space was kept over the exact polish ("the candidate was a KKT point
+    # too"): of two KKT points to tolerance the one with the smaller defect is now kept
+    "equality-slab-under-3e8-nominal": (
+        make_case([[-3.0] * 3] * 3 + [[3.0] * 3], [-3.0, -3.0, -3.0, 3.0], [-3e8] * 3),
+        [-1 / 3] * 3,
+        [0.0] * 4,
     ),
 }
 

@@ -52,6 +52,7 @@ __all__ = [
     "FEAS_RTOL",
     "KKT",
     "ROUND_RTOL",
+    "STAT_RTOL",
     "Certified",
     "farkas_margin",
     "infeasibility_certified",
@@ -64,6 +65,9 @@ __all__ = [
 FEAS_RTOL = 1e-9
 #: A multiplier is non-negative when >= -DUAL_RTOL times the size of the cost's gradient.
 DUAL_RTOL = 1e-13
+#: A stationarity equation holds (at a degenerate point, by NNLS) when its residual is within
+#: STAT_RTOL of its own terms (about 4500 ulps: the NNLS's own rounding).
+STAT_RTOL = 1e-12
 #: A backend answer's row is read as active within this fraction of the row's terms.
 ACTIVE_RTOL = 1e-6
 #: A row below zero by more than this fraction of its terms is violated beyond the rounding of
@@ -190,7 +194,12 @@ class KKT:
                 "lo": self.lo,
                 "hi": self.hi,
                 "E": E,
-                "tols": [ACTIVE_RTOL, FEAS_RTOL, DUAL_RTOL],
+                # the compiled step judges every multiplier against one tolerance (a fraction
+                # of the largest whitened gradient entry), which a huge pull on one variable
+                # makes large enough to pass another's wrong bound: it accepts only
+                # multipliers >= 0 exactly, and leaves the rest to the general iteration,
+                # which judges each against its own terms (_scaled_multipliers)
+                "tols": [ACTIVE_RTOL, FEAS_RTOL, 0.0],
             },
         )
         self._act = np.zeros(self.nr + m, dtype=np.int64)
@@ -338,20 +347,17 @@ class KKT:
                 # on from here by adding the most violated constraint
                 feasible = False
                 continue
-            tol = self._dual_tol(v)
-            cand: list[tuple[float, str, int]] = []
-            if W:
-                nM = np.abs(M[W] * self.S).max(axis=1)
-                cand += [(float(lam[i] * nM[i]), "row", i) for i in range(len(W))]
-            cand += [(float(g[j] * self.S[j]), "lo", j) for j in Bl + pins]
-            cand += [(float(-g[j] * self.S[j]), "hi", j) for j in Bu]
+            # each multiplier against the rounding of its own stationarity equations (not
+            # the largest gradient entry: a bound pulled by 6e14 hid a wrong-signed 1e-3)
+            held = Bl + pins + Bu
+            cand = self._scaled_multipliers(v, W, lam, g, Bl + pins, Bu)
             neg = min(cand, default=(0.0, "", -1))
-            if neg[0] < -tol and (len(W) + len(Bl) + len(pins) + len(Bu) > 1):
+            if neg[0] < -1.0 and self._degenerate(W, lam, held):
                 # a degenerate point (more active constraints than it needs) has many
                 # multipliers: ask whether any non-negative ones exist before moving
-                if self._nnls_ok(v, r, sc, g + (M[W].T @ lam if W else 0.0), tol):
+                if self._nnls_ok(v, r, sc, g + (M[W].T @ lam if W else 0.0)):
                     neg = (0.0, "", -1)
-            if neg[0] < -tol:
+            if neg[0] < -1.0:
                 if neg[1] == "lo" and neg[2] in pins:
                     return self._candidate(v_in, c)  # a column whose cost falls without end
                 if neg[1] == "row":
@@ -367,7 +373,7 @@ class KKT:
                 # problem is ill-conditioned (a huge nominal's pull): the candidate, computed
                 # in the canonical coordinates that keep the correction's digits, is kept
                 same = self._candidate(v_in, c)
-                if same is not None:
+                if same is not None and self._defect(same.v, c) < self._defect(v, c):
                     return same
             # a row of the working set is active when its residual is within rounding of its
             # terms at v or at the candidate the solve started from (a row through the origin
@@ -375,8 +381,7 @@ class KKT:
             sa = sc + np.abs(M) @ np.abs(v_in)
             act = [i for i in W if r[i] <= 1e-9 * sa[i]]
             if any(
-                lam[j] * float(np.abs(M[i] * self.S).max()) > tol and r[i] > 1e-9 * sa[i]
-                for j, i in enumerate(W)
+                val > 1.0 and r[W[j]] > 1e-9 * sa[W[j]] for val, kind, j in cand if kind == "row"
             ):
                 return self._candidate(v_in, c)  # complementarity fails: the solve was not exact
             return Certified(v, self._encode(act, Bl, Bu), it)
@@ -452,14 +457,61 @@ class KKT:
         vio_row = float(-rel[worst]) if worst >= 0 else 0.0
         return vio_row, worst, float(over_lo[jl]), jl, float(over_hi[ju]), ju
 
-    def _dual_tol(self, v: np.ndarray) -> float:
-        """The multipliers' tolerance: DUAL_RTOL of the whitened gradient terms' size."""
-        S = self.S
-        gs = max(
-            float(np.abs(S * (self.Q @ v)).max(initial=0.0)),
-            float(np.abs(S * self.f).max(initial=0.0)),
-        )
-        return DUAL_RTOL * max(gs, 1e-300)
+    def _scaled_multipliers(
+        self,
+        v: np.ndarray,
+        W: list[int],
+        lam: np.ndarray,
+        g: np.ndarray,
+        Bl: list[int],
+        Bu: list[int],
+    ) -> list[tuple[float, str, int]]:
+        """The multipliers of the working set, each over its tolerance (``< -1``: negative
+        beyond rounding), as ``(value, kind, index)``: a row's ``lam_w`` (index into ``W``),
+        a bound's reduced gradient (index of the variable).
+
+        A bound's multiplier is the reduced gradient ``g_j``, judged against ``DUAL_RTOL`` of
+        the terms of its own stationarity equation ``|Q_j| |v| + |f_j| + |M_Wj|^T |lam|``; a
+        row's, whitened, against the largest such terms of the free variables it moves. No
+        tolerance follows another variable's gradient, so a huge pull on one input cannot hide
+        a wrong active set of another (a 1e-6 weight's input beside a 1e6 one at its bound).
+        """
+        S, M = self.S, self.M
+        own = np.abs(self.Q) @ np.abs(v) + np.abs(self.f)
+        if W:
+            own = own + np.abs(M[W]).T @ np.abs(lam)
+        own = np.maximum(DUAL_RTOL * S * own, 1e-300)
+        free = np.ones(self.nv, dtype=bool)
+        free[Bl] = False
+        free[Bu] = False
+        out: list[tuple[float, str, int]] = []
+        for w, i in enumerate(W):
+            if lam[w] == 0.0:
+                continue
+            a = np.abs(M[i] * S) * free
+            if not a.any():
+                continue
+            out.append((float(lam[w] * a.max() / own[a > 0.0].max()), "row", w))
+        out += [(float(g[j] * S[j] / own[j]), "lo", j) for j in Bl]
+        out += [(float(-g[j] * S[j] / own[j]), "hi", j) for j in Bu]
+        return out
+
+    def _degenerate(self, W: list[int], lam: np.ndarray, held: list[int]) -> bool:
+        """Whether the working set's normals (rows and held bounds, whitened) are linearly
+        dependent: only then are its multipliers not unique (and worth an NNLS)."""
+        n = len(W) + len(held)
+        if n <= 1:
+            return False
+        if n > self.nv:
+            return True
+        J = np.zeros((n, self.nv))
+        if W:
+            J[: len(W)] = self.M[W] * self.S
+        J[np.arange(len(W), n), held] = 1.0
+        nrm = np.linalg.norm(J, axis=1)
+        if np.any(nrm == 0.0):
+            return True
+        return bool(_independent(J / nrm[:, None]).size < n)
 
     def _encode(self, rows: list[int], lower: list[int], upper: list[int]) -> tuple[int, ...]:
         """Active rows and bounds in :class:`Certified`'s encoding (inputs' bounds only)."""
@@ -476,7 +528,7 @@ class KKT:
         sc = row_scale(M, c, v)
         if float(np.min(r / np.maximum(sc, 1e-300), initial=0.0)) < -FEAS_RTOL:
             return None
-        if not self._nnls_ok(v, r, sc, self.Q @ v + f, self._dual_tol(v)):
+        if not self._nnls_ok(v, r, sc, self.Q @ v + f):
             return None
         act = np.flatnonzero(r <= 1e-9 * sc).tolist()
         return Certified(
@@ -485,17 +537,29 @@ class KKT:
             0,
         )
 
-    def _nnls_ok(
-        self, v: np.ndarray, r: np.ndarray, sc: np.ndarray, grad: np.ndarray, tol: float
-    ) -> bool:
-        """Whether ``grad = Q v + f`` is a non-negative combination of the gradients of the
-        constraints active at ``v`` (rows within rounding of equality, variables at a bound),
-        to ``tol``: the KKT condition at a degenerate point.
+    def _defect(self, v: np.ndarray, c: np.ndarray) -> float:
+        """The KKT defect of ``v``: the largest stationarity residual over its own terms, with
+        the best non-negative multipliers of the constraints active at ``v`` (:meth:`_nnls_ok`);
+        of two KKT points to tolerance, the one with the smaller defect is the optimum."""
+        r = self.M @ v + c
+        return self._stationarity(v, r, row_scale(self.M, c, v), self.Q @ v + self.f)
 
-        The residual must also be small in each variable's own terms (``1e-9`` of
-        ``|Q_j| |v| + |f_j|`` plus its part of the combination): ``tol`` follows the largest
-        gradient entry, which a huge nominal's pull on an input makes large enough to hide an
-        l1 slack's whole cost (a slack far above its row then passed as optimal).
+    def _nnls_ok(self, v: np.ndarray, r: np.ndarray, sc: np.ndarray, grad: np.ndarray) -> bool:
+        """:meth:`_stationarity` within ``STAT_RTOL``."""
+        return self._stationarity(v, r, sc, grad) <= STAT_RTOL
+
+    def _stationarity(
+        self, v: np.ndarray, r: np.ndarray, sc: np.ndarray, grad: np.ndarray
+    ) -> float:
+        """How far ``grad = Q v + f`` is from a non-negative combination of the gradients of the
+        constraints active at ``v`` (rows within rounding of equality, variables at a bound):
+        the KKT condition, also at a degenerate point (the combination by NNLS).
+
+        The residual is judged in each variable's own terms (over ``|Q_j| |v| + |f_j|`` plus
+        its part of the combination; the largest ratio is returned), never against the largest
+        gradient entry,
+        which a huge nominal's pull on one input makes large enough to hide an l1 slack's
+        whole cost or another input's wrong bound.
         """
         from scipy.optimize import nnls
 
@@ -508,17 +572,17 @@ class KKT:
         gs = grad * S
         own = S * (np.abs(self.Q) @ np.abs(v) + np.abs(self.f))
         if not cols:
-            return bool(np.abs(gs).max(initial=0.0) <= tol and np.all(np.abs(gs) <= 1e-9 * own))
+            return float(np.max(np.abs(gs) / np.maximum(own, 1e-300), initial=0.0))
         J = np.array(cols).T * S[:, None]  # (nv, na), whitened: grad = J lam, lam >= 0
         nJ = np.linalg.norm(J, axis=0)
         nJ[nJ == 0.0] = 1.0
         Jn = J / nJ
         try:
-            lam, res = nnls(Jn, gs)
+            lam, _res = nnls(Jn, gs)
         except (RuntimeError, ValueError):
-            return False
+            return np.inf
         rho = Jn @ lam - gs
-        return bool(res <= tol and np.all(np.abs(rho) <= 1e-9 * (own + np.abs(Jn) @ lam)))
+        return float(np.max(np.abs(rho) / np.maximum(own + np.abs(Jn) @ lam, 1e-300)))
 
     def _solve_eq(
         self,
