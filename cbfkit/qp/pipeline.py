@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -201,8 +201,9 @@ class QPSolver:
         M[:, : self.m] = A
         if margin <= LV_RTOL:
             # no certificate of infeasibility beyond the phase-1 accuracy: is there a verified
-            # optimum (from the least-violating point the QP prefers, or from kb)?
-            for start in (cert.v if cert is not None else v1, self._start()):
+            # optimum (from the least-violating point the QP prefers, from kb, or from the
+            # exact least-violating point, which no backend's state decides)?
+            for start in self._starts(cert.v if cert is not None else v1, c, exact):
                 opt = self.kkt.certify(k, A, c, start)
                 if opt is not None:
                     return self._result(opt, Status.FILTERED, iters, t0)
@@ -219,6 +220,16 @@ class QPSolver:
             log.append(f"least-violation phase: relaxed QP {raw!r}, not verified")
         log.append("feasible to rounding, but the optimum was not verified")
         return None
+
+    def _starts(self, v1: np.ndarray, c: np.ndarray, exact: bool) -> Iterator[np.ndarray]:
+        """Starts of the exact active-set iteration for a QP feasible to rounding: ``v1``, the
+        projected nominal, and (unless ``v1`` was it) the exact least-violating point."""
+        yield v1
+        yield self._start()
+        if not exact:
+            ve = self._exact_lv(c)
+            if ve is not None:
+                yield ve
 
     def _farkas_margin(self, c: np.ndarray, v1: np.ndarray, viol: np.ndarray) -> float:
         """How surely the rows and bounds admit no point (:func:`farkas_margin`), from the
