@@ -37,7 +37,7 @@ import pytest
 from conftest import is_tested_backend
 from hypothesis import HealthCheck, Phase, given, note, settings
 from hypothesis import strategies as st
-from qp_cases import Case, alarm, make_case, problems, reference, solve_case
+from qp_cases import OK, Case, alarm, make_case, problems, reference, solve_case
 
 import cbfkit
 
@@ -216,9 +216,22 @@ def _check_all_solvers(case: Case) -> None:
             found += [f"{solver} (second solve): {p}" for p in problems(case, again, ref)]
             u_call = flt(case.state())
             found += [
-                f"{solver} (flt(x)): {p}" for p in problems(case, res._replace(u=u_call), ref)
+                f"{solver} (flt(x)): {p}" for p in problems(case, _as_call(case, res, u_call), ref)
             ]
     assert not found, "\n".join(found)
+
+
+def _as_call(case: Case, res, u: np.ndarray):
+    """The result ``flt(x)`` stands for: its input ``u``, with the least slack of each soft row
+    at ``u`` (``flt(x)`` returns no slack; a later solve may differ from ``res`` in a slack at
+    rounding level, e.g. 1e-19 on a row through the origin) and RELAXED when one is positive;
+    an INFEASIBLE or FAILED ``res`` keeps its status."""
+    if case.rho is None or res.status not in OK:
+        return res._replace(u=u)
+    soft = np.isfinite(case.rho)
+    sigma = np.where(soft, np.maximum(0.0, -(case.A @ u + case.c)), 0.0)
+    status = cbfkit.Status.RELAXED if np.any(sigma > 0) else res.status
+    return res._replace(u=u, slack=sigma, status=status)
 
 
 @_settings(0)
@@ -401,6 +414,34 @@ REGRESSIONS = {
         ),
         2 * 50003.0**2 / 3,
         [-16667.0] * 3,
+    ),
+    # long profile: rows on s = -3 u1 + 1.7 u2: s >= 3 (twice) and s <= 1.2759 (gap n / 2, n =
+    # ||A_i||), least at s = 3 - gap / 3 (1/6), the QP's preferred point at the bound u2 = -5e5.
+    # The relaxed QP's answer was accepted with its relaxed rows holding to 1e-9 of terms of
+    # 2.5e6, not to rounding: 5e-4 off in u1, violation 1e-6 above the least on every backend
+    "relaxed-rows-to-rounding-far-bound": (
+        make_case(
+            [[-3.0, 1.7], [3.0, -1.7], [-3.0, 1.7]],
+            [-3.0, 1.275906035043333, -3.0],
+            [-3e12, -3e12],
+            lo=[-5e5, -5e5],
+            hi=[0.5, 0.5],
+        ),
+        1 / 6,
+        [(1.7 * -5e5 - (3 - (3 - 1.275906035043333) / 3)) / 3, -5e5],
+    ),
+    # long profile, batch, osqp: s = u1 + u2 <= -1 (twice), <= -0.5 and >= -0.5, least at
+    # s = -5/6, the QP's preferred point k + t P^-1 (1, 1) at 1.35e8 (a dense weight); OSQP's
+    # relaxed answer (s = -0.75, 0.25 off in terms of 8e8) was INFEASIBLE, 12 % above the least
+    "relaxed-rows-dense-weight-3e8-nominal": (
+        make_case(
+            [[-3.0, -3.0]] * 3 + [[3.0, 3.0]],
+            [-1.5, -3.0, -3.0, 1.5],
+            [-3e8, -3e8],
+            P=[[291.28834523157843, -42.30713187318659], [-42.30713187318659, 84.09756053995612]],
+        ),
+        1.5 / (9 / 291.28834523157843 + 9 / 84.09756053995612),
+        None,
     ),
 }
 

@@ -193,17 +193,28 @@ class QPSolver:
         if self._over(t0):
             return self._failed(k, None, t0, iters, self._budget_reason(t0))
         v0 = cn.original(z) if outcome == base.SOLVED else v1  # type: ignore[arg-type]
-        cert = self.kkt.certify(k, A, c2, v0)
-        if cert is None and outcome == base.SOLVED:
-            cert = self.kkt.certify(k, A, c2, v1)
-        if cert is None:  # the exact active-set iteration on the relaxed rows, from kb
-            cert = self.kkt.certify(k, A, c2, self._start())
+        # the relaxed QP's optimum from the backend's answer, else from the least-violating
+        # point, else from kb (the exact active-set iteration on the relaxed rows). It is the
+        # least-violating input only if its relaxed rows hold to rounding: to FEAS_RTOL of
+        # terms of 8e8 (an input of 1.35e8 along the rows' null space) a relaxed row may miss
+        # its violation by 0.25, and the input is then not least-violating
+        starts = [v0, v1] if outcome == base.SOLVED else [v1]
+        cert = loose = None
+        for start in [*starts, self._start()]:
+            got = self.kkt.certify(k, A, c2, start)
+            if got is None:
+                continue
+            if rows_hold(A, self._E, c2, got.v, ROUND_RTOL):
+                cert = got
+                break
+            loose = loose or got
         M[:, : self.m] = A
         if margin <= LV_RTOL:
             # no certificate of infeasibility beyond the phase-1 accuracy: is there a verified
             # optimum (from the least-violating point the QP prefers, from kb, or from the
             # exact least-violating point, which no backend's state decides)?
-            for start in self._starts(cert.v if cert is not None else v1, c, exact):
+            near = cert or loose
+            for start in self._starts(near.v if near is not None else v1, c, exact):
                 opt = self.kkt.certify(k, A, c, start)
                 if opt is not None:
                     return self._result(opt, Status.FILTERED, iters, t0)
