@@ -13,9 +13,17 @@ accepts the point only when
 
 - every row holds to ``FEAS_RTOL`` of its own terms, ``A_i u + E_i a + c_i >=
   -FEAS_RTOL (|c_i| + sum_j |M_ij v_j|)`` (``M = [A E]``), and the bounds hold exactly, and
-- every multiplier of the active set is non-negative to ``DUAL_RTOL`` of the gradient's size.
+- every multiplier of the active set is non-negative to ``DUAL_RTOL`` of the terms of its own
+  stationarity equations (a bound's: ``|Q_j| |v| + |f_j| + |M_Wj|^T |lam|``; a row's: the
+  largest of those of the free variables it moves), never of another variable's gradient: a
+  bound under a pull of 4e11 (whitened) must not hide a wrong-signed 1e-3 on another input;
+  where the active constraints are linearly dependent (more than the point needs), some
+  non-negative multipliers must balance the gradient to ``STAT_RTOL`` of each variable's
+  own terms (NNLS).
 
-These are the KKT conditions of a convex QP, so the point is its optimum. A wrong active set
+These are the KKT conditions of a convex QP, so the point is its optimum. Of two points that
+pass (the polished one and the candidate it came from), the one with the smaller KKT defect
+is kept. A wrong active set
 (a scaled, stale or inaccurate answer) is repaired by adding the most violated row or dropping
 the most negative multiplier, a few times; from a feasible candidate (e.g. the least-violating
 point, which satisfies the relaxed rows of the least-violation phase) the repair is a primal
@@ -63,7 +71,8 @@ __all__ = [
 
 #: A row holds when its residual is >= -FEAS_RTOL times the size of its own terms.
 FEAS_RTOL = 1e-9
-#: A multiplier is non-negative when >= -DUAL_RTOL times the size of the cost's gradient.
+#: A multiplier is non-negative when >= -DUAL_RTOL times the terms of its own stationarity
+#: equations (:meth:`KKT._scaled_multipliers`).
 DUAL_RTOL = 1e-13
 #: A stationarity equation holds (at a degenerate point, by NNLS) when its residual is within
 #: STAT_RTOL of its own terms (about 4500 ulps: the NNLS's own rounding).
