@@ -25,6 +25,7 @@ import math
 import numba
 import numpy as np
 
+from .. import _jitcache
 from ..qp import kernels, least_violation
 from ..qp.backends.goldfarb_idnani import (
     GI_INFEASIBLE,
@@ -447,3 +448,15 @@ class PlainStep:
             cn.any_void_bad = False
             cn.capped = code == FILLED_CAPPED or (code >= CERTIFIED and bool(cn.scalars[1] != 0.0))
         return code
+
+
+def _sources() -> list[str]:
+    from .. import tape
+    from ..qp import kernels as k
+    from ..qp import least_violation as lv
+    from ..qp.backends import goldfarb_idnani as gi
+
+    return [__file__, tape.__file__, k.__file__, lv.__file__, gi.__file__]
+
+
+_jitcache.guard([prestep, solve_step], _sources())

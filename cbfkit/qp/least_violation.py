@@ -32,6 +32,7 @@ import math
 import numba
 import numpy as np
 
+from .. import _jitcache
 from . import kernels
 from .backends.goldfarb_idnani import gi_solve
 
@@ -139,6 +140,90 @@ def _lsq_need(
         if bad > tol:
             need = max(need, bad / max(tol, 1e-300))
     return need
+
+
+@_jit
+def _exact_violations(
+    A: np.ndarray,
+    c: np.ndarray,
+    n: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    v0: np.ndarray,
+    S: np.ndarray,
+    ns: int,
+    viol: np.ndarray,
+    K: np.ndarray,
+    t: np.ndarray,
+    u: np.ndarray,
+    keep: np.ndarray,
+) -> None:
+    """The violations of the rows ``S[:ns]`` (violated at ``v0``) made exact: the least squares
+    of ``(A_i u + c_i) / n_i`` over the inputs ``v0`` leaves free (the others at their bound)
+    has one residual, whatever the solution, and a point accurate only to the canonical form's
+    rounding gives it to that rounding alone. Kept when it is not larger (its relaxed rows then
+    hold at the least-violating point; the certificate that follows checks them)."""
+    m = A.shape[1]
+    nf = 0
+    for j in range(m):
+        if lo[j] < v0[j] < hi[j]:
+            nf += 1
+    if nf == 0:
+        return
+    F = keep  # scratch for the free indices' mask is not needed: recompute on the fly
+    Km = K[: nf * nf].reshape((nf, nf))
+    ia = 0
+    for j in range(m):
+        if not lo[j] < v0[j] < hi[j]:
+            continue
+        jb_i = 0
+        for jb in range(m):
+            if not lo[jb] < v0[jb] < hi[jb]:
+                continue
+            g = 0.0
+            for w in range(ns):
+                i = S[w]
+                g += A[i, j] * A[i, jb] / (n[i] * n[i])
+            Km[ia, jb_i] = g
+            jb_i += 1
+        r = 0.0
+        for w in range(ns):
+            i = S[w]
+            b = c[i]
+            for jb in range(m):
+                if not lo[jb] < v0[jb] < hi[jb]:
+                    b += A[i, jb] * v0[jb]
+            r -= A[i, j] * b / (n[i] * n[i])
+        t[ia] = r
+        ia += 1
+    kernels._cholesky_skip(Km, nf, F)
+    for ia in range(nf):
+        if not F[ia]:
+            t[ia] = 0.0
+    kernels._cho_solve(Km, nf, t)
+    ia = 0
+    for j in range(m):
+        if lo[j] < v0[j] < hi[j]:
+            u[j] = t[ia]
+            ia += 1
+        else:
+            u[j] = v0[j]
+    old, new = 0.0, 0.0
+    for w in range(ns):
+        i = S[w]
+        r = c[i]
+        for j in range(m):
+            r += A[i, j] * u[j]
+        new += (min(r, 0.0) / n[i]) ** 2
+        old += (viol[i] / n[i]) ** 2
+    if not new <= old:
+        return
+    for w in range(ns):
+        i = S[w]
+        r = c[i]
+        for j in range(m):
+            r += A[i, j] * u[j]
+        viol[i] = max(-r, 0.0)
 
 
 @_jit
@@ -339,6 +424,20 @@ def infeasible_step(
             return NOT_LEAST
         if not at_lo and not at_hi and abs(g) > tol:
             return NOT_LEAST
+    met = True  # no row at its boundary beside the violated ones (they would bind the polish)
+    for i in range(nr):
+        if viol[i] == 0.0:
+            r = c[i]
+            sc = abs(c[i])
+            for j in range(m):
+                r += A[i, j] * v0[j]
+                sc += abs(A[i, j] * v0[j])
+            if r <= 1e-9 * sc:
+                met = False
+    if met:
+        _exact_violations(A, c, n, lo, hi, v0, S, ns, viol, K, t, asz, keep)
+        for w in range(ns):
+            y[S[w]] = viol[S[w]] / (n[S[w]] * n[S[w]])
     margin = _farkas(A, c, lo, hi, y, 1e-9)
     # columns the combination must leave at zero: no bound on its side, or rounding-sized
     nzc = 0
@@ -446,3 +545,12 @@ def infeasible_step(
     for j in range(m):
         v[j] = v0[j]
     return count
+
+
+def _sources() -> list[str]:
+    from .backends import goldfarb_idnani as gi
+
+    return [__file__, kernels.__file__, gi.__file__]
+
+
+_jitcache.guard([infeasible_step, _exact_violations], _sources())

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -50,6 +50,7 @@ from .verify import (
     ROUND_RTOL,
     Certified,
     farkas_margin,
+    least_violation_lsq,
     row_scale,
     rows_hold,
 )
@@ -208,16 +209,28 @@ class QPSolver:
         if self._over(t0):
             return self._failed(k, None, t0, iters, self._budget_reason(t0))
         v0 = cn.original(z) if outcome == base.SOLVED else v1  # type: ignore[arg-type]
-        cert = self.kkt.certify(k, A, c2, v0)
-        if cert is None and outcome == base.SOLVED:
-            cert = self.kkt.certify(k, A, c2, v1)
-        if cert is None:  # the exact active-set iteration on the relaxed rows, from kb
-            cert = self.kkt.certify(k, A, c2, self._start())
+        # the relaxed QP's optimum from the backend's answer, else from the least-violating
+        # point, else from kb (the exact active-set iteration on the relaxed rows). It is the
+        # least-violating input only if its relaxed rows hold to rounding: to FEAS_RTOL of
+        # terms of 8e8 (an input of 1.35e8 along the rows' null space) a relaxed row may miss
+        # its violation by 0.25, and the input is then not least-violating
+        starts = [v0, v1] if outcome == base.SOLVED else [v1]
+        cert = loose = None
+        for start in [*starts, self._start()]:
+            got = self.kkt.certify(k, A, c2, start)
+            if got is None:
+                continue
+            if rows_hold(A, self._E, c2, got.v, ROUND_RTOL):
+                cert = got
+                break
+            loose = loose or got
         M[:, : self.m] = A
         if margin <= LV_RTOL:
             # no certificate of infeasibility beyond the phase-1 accuracy: is there a verified
-            # optimum (from the least-violating point the QP prefers, or from kb)?
-            for start in (cert.v if cert is not None else v1, self._start()):
+            # optimum (from the least-violating point the QP prefers, from kb, or from the
+            # exact least-violating point, which no backend's state decides)?
+            near = cert or loose
+            for start in self._starts(near.v if near is not None else v1, c, exact):
                 opt = self.kkt.certify(k, A, c, start)
                 if opt is not None:
                     return self._result(opt, Status.FILTERED, iters, t0)
@@ -275,6 +288,16 @@ class QPSolver:
         cert = Certified(v, tuple(K._act[:count].tolist()), 0)
         reason = self.compiled_infeasible_reason(float(info[0]), why)
         return self._result(cert, Status.INFEASIBLE, iters + int(info[2]), t0, reason)
+
+    def _starts(self, v1: np.ndarray, c: np.ndarray, exact: bool) -> Iterator[np.ndarray]:
+        """Starts of the exact active-set iteration for a QP feasible to rounding: ``v1``, the
+        projected nominal, and (unless ``v1`` was it) the exact least-violating point."""
+        yield v1
+        yield self._start()
+        if not exact:
+            ve = self._exact_lv(c)
+            if ve is not None:
+                yield ve
 
     def _farkas_margin(self, c: np.ndarray, v1: np.ndarray, viol: np.ndarray) -> float:
         """How surely the rows and bounds admit no point (:func:`farkas_margin`), from the
@@ -613,48 +636,3 @@ def lsq_optimal(
         or np.any(g[at_lo & ~at_hi] < -tol[at_lo & ~at_hi])
         or np.any(g[at_hi & ~at_lo] > tol[at_hi & ~at_lo])
     )
-
-
-def least_violation_lsq(
-    M: np.ndarray, c: np.ndarray, n: np.ndarray, lo: np.ndarray, hi: np.ndarray
-) -> np.ndarray | None:
-    """A minimiser ``v`` of ``sum_i (max(0, -(M_i v + c_i)) / n_i)^2`` over ``lo <= v <= hi``.
-
-    With a slack ``p_i >= 0`` per row it is the bounded linear least squares
-    ``min sum_i ((M_i v + c_i) / n_i - p_i)^2`` (at its optimum ``p_i`` closes every satisfied
-    row and is 0 on the violated ones), solved by the bounded-variable active-set method
-    (BVLS, scipy), which ends with an exact (minimum-norm) least-squares solve on its free set:
-    the point nearest the origin, whose rows have the smallest terms. The columns are
-    equilibrated; variables fixed by ``lo == hi`` are eliminated first.
-
-    Args:
-        M: Rows, shape (nr, nv). c: offsets, shape (nr,). n: row weights, shape (nr,), > 0.
-        lo, hi: Bounds of v, shape (nv,) (``-inf`` / ``inf`` allowed).
-
-    Returns:
-        ``v`` of shape (nv,) within the bounds, or None when BVLS did not converge.
-    """
-    from scipy.optimize import lsq_linear
-
-    nr, nv = M.shape
-    fixed = lo >= hi
-    F = np.flatnonzero(~fixed)
-    v = np.where(fixed, lo, 0.0)
-    Mn = M / n[:, None]
-    b = -c / n
-    if fixed.any():
-        b = b - Mn[:, fixed] @ lo[fixed]
-    col = np.linalg.norm(Mn[:, F], axis=0)
-    S = np.where(col > 0.0, 1.0 / np.where(col > 0.0, col, 1.0), 1.0)
-    B = np.hstack([Mn[:, F] * S, -np.eye(nr)])
-    xlo = np.concatenate([lo[F] / S, np.zeros(nr)])
-    xhi = np.concatenate([hi[F] / S, np.full(nr, np.inf)])
-    try:
-        res = lsq_linear(B, b, bounds=(xlo, xhi), method="bvls", tol=1e-13, max_iter=50 * (nv + nr))
-    except (ValueError, np.linalg.LinAlgError):
-        return None
-    x = np.asarray(res.x, dtype=np.float64)
-    if res.status < 1 or not np.all(np.isfinite(x)):
-        return None
-    v[F] = np.minimum(np.maximum(x[: F.size] * S, lo[F]), hi[F])
-    return v

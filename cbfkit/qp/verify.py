@@ -13,13 +13,29 @@ accepts the point only when
 
 - every row holds to ``FEAS_RTOL`` of its own terms, ``A_i u + E_i a + c_i >=
   -FEAS_RTOL (|c_i| + sum_j |M_ij v_j|)`` (``M = [A E]``), and the bounds hold exactly, and
-- every multiplier of the active set is non-negative to ``DUAL_RTOL`` of the gradient's size.
+- every multiplier of the active set is non-negative to ``DUAL_RTOL`` of the terms of its own
+  stationarity equations (a bound's: ``|Q_j| |v| + |f_j| + |M_Wj|^T |lam|``; a row's: the
+  largest of those of the free variables it moves), never of another variable's gradient: a
+  bound under a pull of 4e11 (whitened) must not hide a wrong-signed 1e-3 on another input;
+  where the active constraints are linearly dependent (more than the point needs), some
+  non-negative multipliers must balance the gradient to ``STAT_RTOL`` of each variable's
+  own terms (NNLS).
 
-These are the KKT conditions of a convex QP, so the point is its optimum. A wrong active set
+These are the KKT conditions of a convex QP, so the point is its optimum. Of two points that
+pass (the polished one and the candidate it came from), the one with the smaller KKT defect
+is kept. A wrong active set
 (a scaled, stale or inaccurate answer) is repaired by adding the most violated row or dropping
 the most negative multiplier, a few times; from a feasible candidate (e.g. the least-violating
 point, which satisfies the relaxed rows of the least-violation phase) the repair is a primal
-active-set method, whose every step stays feasible. Each equality solve is centred on the
+active-set method, whose every step stays feasible. Of linearly dependent rows in the working
+set (parallel rows with other offsets, a thin slab) only one can be held: the row that blocks a
+step, or is the most violated, is imposed in place of the one it depends on, and the others
+stay in the step's ratio test. A start feasible only relative to far terms (a row violated by 3
+in terms of 5e9) can leave a row violated once the iterate is small: the iteration then looks
+for a feasible point again, and a search that stalls (rows that contradict given the bounds
+held so far) restarts once, as a primal method, from the exact least-violating point
+(:func:`least_violation_lsq`, feasible whenever the QP is), so the result does not depend on
+where the candidate came from. Each equality solve is centred on the
 current iterate and, when the step is much longer than the answer (from the unconstrained
 optimum of a huge nominal), refined centred on the answer (up to three times), so no digit of
 a small answer is lost to a far centre. If the repair does not converge, :func:`certify`
@@ -44,17 +60,23 @@ __all__ = [
     "FEAS_RTOL",
     "KKT",
     "ROUND_RTOL",
+    "STAT_RTOL",
     "Certified",
     "farkas_margin",
     "infeasibility_certified",
+    "least_violation_lsq",
     "row_scale",
     "rows_hold",
 ]
 
 #: A row holds when its residual is >= -FEAS_RTOL times the size of its own terms.
 FEAS_RTOL = 1e-9
-#: A multiplier is non-negative when >= -DUAL_RTOL times the size of the cost's gradient.
+#: A multiplier is non-negative when >= -DUAL_RTOL times the terms of its own stationarity
+#: equations (:meth:`KKT._scaled_multipliers`).
 DUAL_RTOL = 1e-13
+#: A stationarity equation holds (at a degenerate point, by NNLS) when its residual is within
+#: STAT_RTOL of its own terms (about 4500 ulps: the NNLS's own rounding).
+STAT_RTOL = 1e-12
 #: A backend answer's row is read as active within this fraction of the row's terms.
 ACTIVE_RTOL = 1e-6
 #: A row below zero by more than this fraction of its terms is violated beyond the rounding of
@@ -156,7 +178,12 @@ class KKT:
                 "lo": self.lo,
                 "hi": self.hi,
                 "E": E,
-                "tols": [ACTIVE_RTOL, FEAS_RTOL, DUAL_RTOL],
+                # the compiled step judges every multiplier against one tolerance (a fraction
+                # of the largest whitened gradient entry), which a huge pull on one variable
+                # makes large enough to pass another's wrong bound: it accepts only
+                # multipliers >= 0 exactly, and leaves the rest to the general iteration,
+                # which judges each against its own terms (_scaled_multipliers)
+                "tols": [ACTIVE_RTOL, FEAS_RTOL, 0.0],
             },
         )
         self._act = np.zeros(self.nr + m, dtype=np.int64)
@@ -189,18 +216,20 @@ class KKT:
         M[:, :m] = A
         f[:m] = -self.P2 @ k
         v = np.minimum(np.maximum(v0, lo), hi)
-        r = M @ v + c
-        sc = row_scale(M, c, v)
-        W = [int(i) for i in np.flatnonzero(r <= ACTIVE_RTOL * sc)]
-        vs = ACTIVE_RTOL * np.abs(v)
-        vs = np.maximum(vs, 1e-300)
-        Bl = [int(j) for j in np.flatnonzero(v - lo <= vs)]
-        Bu = [int(j) for j in np.flatnonzero(hi - v <= vs) if j not in Bl]
+        W, Bl, Bu, feasible = self._working_set(v, c)
         v_in = v.copy()
-        # whether v is a feasible iterate: then the iteration is a primal active-set method
-        # (every step stays feasible, so it cannot wander off), else it first looks for a
-        # feasible point by adding the most violated constraint
-        feasible = bool(np.min(r / np.maximum(sc, 1e-300), initial=0.0) >= -FEAS_RTOL)
+        # feasible: the iteration is a primal active-set method (every step stays feasible,
+        # so it cannot wander off); else it first looks for a feasible point by adding the
+        # most violated constraint. The row ``lead`` must be imposed at the next solve (it
+        # just blocked a step, or is the worst violated): when it is parallel to (or a
+        # combination of) rows of W, it replaces one of them instead of being dropped as
+        # dependent. A row that needs replacing twice means the search for a feasible point
+        # is stalled (rows that contradict given the bounds held so far): it restarts once
+        # from the exact least-violating point (:func:`least_violation_lsq`), feasible when
+        # the QP is, as a primal method
+        lead = -1
+        swapped: set[int] = set()
+        restarted = False
         for it in range(self.maxit):
             # a zero-weight column none of whose rows is in the working set is pinned at its
             # lower bound for this solve only: once one of its rows enters, the row sets it
@@ -209,10 +238,11 @@ class KKT:
                 for j, rows in self._linear
                 if j not in Bl and j not in Bu and not any(i in W for i in rows)
             ]
-            sol = self._solve_eq(c, W, Bl + pins, Bu, v)
+            sol = self._solve_eq(c, W, Bl + pins, Bu, v, lead)
             if sol is None:
                 return self._candidate(v_in, c)
-            v_eq, lam, g, _eq = sol
+            v_eq, lam, g, imp = sol
+            lead = -1
             if feasible:
                 # a primal active-set step: move toward v_eq as far as feasibility allows
                 p = v_eq - v
@@ -220,7 +250,7 @@ class KKT:
                 r = M @ v + c
                 alpha, block = 1.0, None
                 for i in np.flatnonzero(Mp < 0.0):
-                    if i in W:
+                    if i in imp:  # a row of W dropped as dependent is not held: it may block
                         continue
                     a_i = max(r[i], 0.0) / -Mp[i]
                     if a_i < alpha:
@@ -240,7 +270,9 @@ class KKT:
                     v = v + alpha * p
                     kind, idx = block
                     if kind == "row":
-                        W.append(idx)
+                        if idx not in W:
+                            W.append(idx)
+                        lead = idx
                     elif kind == "lo":
                         v[idx] = lo[idx]
                         Bl.append(idx)
@@ -252,7 +284,7 @@ class KKT:
             else:
                 v = v_eq
                 vio_row, worst, vio_lo, jl, vio_hi, ju = self._worst(v, c)
-                if vio_row > FEAS_RTOL and worst in W and vio_row >= max(vio_lo, vio_hi):
+                if vio_row > FEAS_RTOL and worst in imp and vio_row >= max(vio_lo, vio_hi):
                     # a row the solve imposed is left violated: the rounding of a step from a
                     # far centre (a row through the origin is violated by any negative
                     # rounding). The same set solved centred on the origin is exact there
@@ -260,13 +292,25 @@ class KKT:
                     if sol0 is not None:
                         w0 = self._worst(sol0[0], c)
                         if max(w0[0], w0[2], w0[4]) <= FEAS_RTOL:
-                            v_eq, lam, g, _eq = sol0
+                            v_eq, lam, g, imp = sol0
                             v = v_eq
                             vio_row, worst, vio_lo, jl, vio_hi, ju = w0
                 if max(vio_row, vio_lo, vio_hi) > FEAS_RTOL:
+                    stalled = vio_row >= max(vio_lo, vio_hi) and worst in swapped
+                    if (stalled or it >= self.nr + self.nv) and not restarted:
+                        restarted = True
+                        vf = self._feasible_point(c)
+                        if vf is None:
+                            return self._candidate(v_in, c)
+                        v = vf
+                        W, Bl, Bu, feasible = self._working_set(v, c)
+                        continue
                     if vio_row >= max(vio_lo, vio_hi):
                         if worst not in W:
                             W.append(worst)
+                        elif worst not in imp:
+                            swapped.add(worst)
+                        lead = worst  # imposed next, even if W holds a row it depends on
                         fixed = Bl + Bu
                         if len(fixed) == self.nv:  # nothing free to move: release one variable
                             jr = max(fixed, key=lambda i: abs(M[worst, i]))
@@ -281,21 +325,23 @@ class KKT:
             r = M @ v + c
             sc = row_scale(M, c, v)
             if float(np.min(r / np.maximum(sc, 1e-300), initial=0.0)) < -FEAS_RTOL:
-                return self._candidate(v_in, c)  # rounding drove an iterate out
-            tol = self._dual_tol(v)
-            cand: list[tuple[float, str, int]] = []
-            if W:
-                nM = np.abs(M[W] * self.S).max(axis=1)
-                cand += [(float(lam[i] * nM[i]), "row", i) for i in range(len(W))]
-            cand += [(float(g[j] * self.S[j]), "lo", j) for j in Bl + pins]
-            cand += [(float(-g[j] * self.S[j]), "hi", j) for j in Bu]
+                # a primal step left a row violated: the start was feasible only relative to
+                # its far terms (a row violated by 3 in terms of 5e9 is violated beyond rounding
+                # once the iterate is O(1)), or a dependent row was not held. The iteration goes
+                # on from here by adding the most violated constraint
+                feasible = False
+                continue
+            # each multiplier against the rounding of its own stationarity equations (not
+            # the largest gradient entry: a bound pulled by 6e14 hid a wrong-signed 1e-3)
+            held = Bl + pins + Bu
+            cand = self._scaled_multipliers(v, W, lam, g, Bl + pins, Bu)
             neg = min(cand, default=(0.0, "", -1))
-            if neg[0] < -tol and (len(W) + len(Bl) + len(pins) + len(Bu) > 1):
+            if neg[0] < -1.0 and self._degenerate(W, lam, held):
                 # a degenerate point (more active constraints than it needs) has many
                 # multipliers: ask whether any non-negative ones exist before moving
-                if self._nnls_ok(v, r, sc, g + (M[W].T @ lam if W else 0.0), tol):
+                if self._nnls_ok(v, r, sc, g + (M[W].T @ lam if W else 0.0)):
                     neg = (0.0, "", -1)
-            if neg[0] < -tol:
+            if neg[0] < -1.0:
                 if neg[1] == "lo" and neg[2] in pins:
                     return self._candidate(v_in, c)  # a column whose cost falls without end
                 if neg[1] == "row":
@@ -311,7 +357,7 @@ class KKT:
                 # problem is ill-conditioned (a huge nominal's pull): the candidate, computed
                 # in the canonical coordinates that keep the correction's digits, is kept
                 same = self._candidate(v_in, c)
-                if same is not None:
+                if same is not None and self._defect(same.v, c) < self._defect(v, c):
                     return same
             # a row of the working set is active when its residual is within rounding of its
             # terms at v or at the candidate the solve started from (a row through the origin
@@ -319,12 +365,39 @@ class KKT:
             sa = sc + np.abs(M) @ np.abs(v_in)
             act = [i for i in W if r[i] <= 1e-9 * sa[i]]
             if any(
-                lam[j] * float(np.abs(M[i] * self.S).max()) > tol and r[i] > 1e-9 * sa[i]
-                for j, i in enumerate(W)
+                val > 1.0 and r[W[j]] > 1e-9 * sa[W[j]] for val, kind, j in cand if kind == "row"
             ):
                 return self._candidate(v_in, c)  # complementarity fails: the solve was not exact
             return Certified(v, self._encode(act, Bl, Bu), it)
         return self._candidate(v_in, c)
+
+    def _working_set(
+        self, v: np.ndarray, c: np.ndarray
+    ) -> tuple[list[int], list[int], list[int], bool]:
+        """The constraints active at ``v`` (rows within ``ACTIVE_RTOL`` of their terms,
+        variables at a bound) and whether ``v`` is feasible to ``FEAS_RTOL``."""
+        M, lo, hi = self.M, self.lo, self.hi
+        r = M @ v + c
+        sc = row_scale(M, c, v)
+        W = [int(i) for i in np.flatnonzero(r <= ACTIVE_RTOL * sc)]
+        vs = np.maximum(ACTIVE_RTOL * np.abs(v), 1e-300)
+        Bl = [int(j) for j in np.flatnonzero(v - lo <= vs)]
+        Bu = [int(j) for j in np.flatnonzero(hi - v <= vs) if j not in Bl]
+        feasible = bool(np.min(r / np.maximum(sc, 1e-300), initial=0.0) >= -FEAS_RTOL)
+        return W, Bl, Bu, feasible
+
+    def _feasible_point(self, c: np.ndarray) -> np.ndarray | None:
+        """A point within the bounds that meets every row to ``FEAS_RTOL`` (the exact
+        least-violating point of the rows), or None when the rows admit none."""
+        M = self.M
+        n = np.abs(M * self.S).max(axis=1)
+        v = least_violation_lsq(M, c, np.where(n > 0.0, n, 1.0), self.lo, self.hi)
+        if v is None or not np.all(np.isfinite(v)):
+            return None
+        r = M @ v + c
+        if float(np.min(r / np.maximum(row_scale(M, c, v), 1e-300), initial=0.0)) < -FEAS_RTOL:
+            return None
+        return v
 
     def certify_z(
         self, k: np.ndarray, A: np.ndarray, c: np.ndarray, z: np.ndarray, cn: Canonical
@@ -368,14 +441,61 @@ class KKT:
         vio_row = float(-rel[worst]) if worst >= 0 else 0.0
         return vio_row, worst, float(over_lo[jl]), jl, float(over_hi[ju]), ju
 
-    def _dual_tol(self, v: np.ndarray) -> float:
-        """The multipliers' tolerance: DUAL_RTOL of the whitened gradient terms' size."""
-        S = self.S
-        gs = max(
-            float(np.abs(S * (self.Q @ v)).max(initial=0.0)),
-            float(np.abs(S * self.f).max(initial=0.0)),
-        )
-        return DUAL_RTOL * max(gs, 1e-300)
+    def _scaled_multipliers(
+        self,
+        v: np.ndarray,
+        W: list[int],
+        lam: np.ndarray,
+        g: np.ndarray,
+        Bl: list[int],
+        Bu: list[int],
+    ) -> list[tuple[float, str, int]]:
+        """The multipliers of the working set, each over its tolerance (``< -1``: negative
+        beyond rounding), as ``(value, kind, index)``: a row's ``lam_w`` (index into ``W``),
+        a bound's reduced gradient (index of the variable).
+
+        A bound's multiplier is the reduced gradient ``g_j``, judged against ``DUAL_RTOL`` of
+        the terms of its own stationarity equation ``|Q_j| |v| + |f_j| + |M_Wj|^T |lam|``; a
+        row's, whitened, against the largest such terms of the free variables it moves. No
+        tolerance follows another variable's gradient, so a huge pull on one input cannot hide
+        a wrong active set of another (a 1e-6 weight's input beside a 1e6 one at its bound).
+        """
+        S, M = self.S, self.M
+        own = np.abs(self.Q) @ np.abs(v) + np.abs(self.f)
+        if W:
+            own = own + np.abs(M[W]).T @ np.abs(lam)
+        own = np.maximum(DUAL_RTOL * S * own, 1e-300)
+        free = np.ones(self.nv, dtype=bool)
+        free[Bl] = False
+        free[Bu] = False
+        out: list[tuple[float, str, int]] = []
+        for w, i in enumerate(W):
+            if lam[w] == 0.0:
+                continue
+            a = np.abs(M[i] * S) * free
+            if not a.any():
+                continue
+            out.append((float(lam[w] * a.max() / own[a > 0.0].max()), "row", w))
+        out += [(float(g[j] * S[j] / own[j]), "lo", j) for j in Bl]
+        out += [(float(-g[j] * S[j] / own[j]), "hi", j) for j in Bu]
+        return out
+
+    def _degenerate(self, W: list[int], lam: np.ndarray, held: list[int]) -> bool:
+        """Whether the working set's normals (rows and held bounds, whitened) are linearly
+        dependent: only then are its multipliers not unique (and worth an NNLS)."""
+        n = len(W) + len(held)
+        if n <= 1:
+            return False
+        if n > self.nv:
+            return True
+        J = np.zeros((n, self.nv))
+        if W:
+            J[: len(W)] = self.M[W] * self.S
+        J[np.arange(len(W), n), held] = 1.0
+        nrm = np.linalg.norm(J, axis=1)
+        if np.any(nrm == 0.0):
+            return True
+        return bool(_independent(J / nrm[:, None]).size < n)
 
     def _encode(self, rows: list[int], lower: list[int], upper: list[int]) -> tuple[int, ...]:
         """Active rows and bounds in :class:`Certified`'s encoding (inputs' bounds only)."""
@@ -392,7 +512,7 @@ class KKT:
         sc = row_scale(M, c, v)
         if float(np.min(r / np.maximum(sc, 1e-300), initial=0.0)) < -FEAS_RTOL:
             return None
-        if not self._nnls_ok(v, r, sc, self.Q @ v + f, self._dual_tol(v)):
+        if not self._nnls_ok(v, r, sc, self.Q @ v + f):
             return None
         act = np.flatnonzero(r <= 1e-9 * sc).tolist()
         return Certified(
@@ -401,17 +521,29 @@ class KKT:
             0,
         )
 
-    def _nnls_ok(
-        self, v: np.ndarray, r: np.ndarray, sc: np.ndarray, grad: np.ndarray, tol: float
-    ) -> bool:
-        """Whether ``grad = Q v + f`` is a non-negative combination of the gradients of the
-        constraints active at ``v`` (rows within rounding of equality, variables at a bound),
-        to ``tol``: the KKT condition at a degenerate point.
+    def _defect(self, v: np.ndarray, c: np.ndarray) -> float:
+        """The KKT defect of ``v``: the largest stationarity residual over its own terms, with
+        the best non-negative multipliers of the constraints active at ``v`` (:meth:`_nnls_ok`);
+        of two KKT points to tolerance, the one with the smaller defect is the optimum."""
+        r = self.M @ v + c
+        return self._stationarity(v, r, row_scale(self.M, c, v), self.Q @ v + self.f)
 
-        The residual must also be small in each variable's own terms (``1e-9`` of
-        ``|Q_j| |v| + |f_j|`` plus its part of the combination): ``tol`` follows the largest
-        gradient entry, which a huge nominal's pull on an input makes large enough to hide an
-        l1 slack's whole cost (a slack far above its row then passed as optimal).
+    def _nnls_ok(self, v: np.ndarray, r: np.ndarray, sc: np.ndarray, grad: np.ndarray) -> bool:
+        """:meth:`_stationarity` within ``STAT_RTOL``."""
+        return self._stationarity(v, r, sc, grad) <= STAT_RTOL
+
+    def _stationarity(
+        self, v: np.ndarray, r: np.ndarray, sc: np.ndarray, grad: np.ndarray
+    ) -> float:
+        """How far ``grad = Q v + f`` is from a non-negative combination of the gradients of the
+        constraints active at ``v`` (rows within rounding of equality, variables at a bound):
+        the KKT condition, also at a degenerate point (the combination by NNLS).
+
+        The residual is judged in each variable's own terms (over ``|Q_j| |v| + |f_j|`` plus
+        its part of the combination; the largest ratio is returned), never against the largest
+        gradient entry,
+        which a huge nominal's pull on one input makes large enough to hide an l1 slack's
+        whole cost or another input's wrong bound.
         """
         from scipy.optimize import nnls
 
@@ -424,26 +556,34 @@ class KKT:
         gs = grad * S
         own = S * (np.abs(self.Q) @ np.abs(v) + np.abs(self.f))
         if not cols:
-            return bool(np.abs(gs).max(initial=0.0) <= tol and np.all(np.abs(gs) <= 1e-9 * own))
+            return float(np.max(np.abs(gs) / np.maximum(own, 1e-300), initial=0.0))
         J = np.array(cols).T * S[:, None]  # (nv, na), whitened: grad = J lam, lam >= 0
         nJ = np.linalg.norm(J, axis=0)
         nJ[nJ == 0.0] = 1.0
         Jn = J / nJ
         try:
-            lam, res = nnls(Jn, gs)
+            lam, _res = nnls(Jn, gs)
         except (RuntimeError, ValueError):
-            return False
+            return np.inf
         rho = Jn @ lam - gs
-        return bool(res <= tol and np.all(np.abs(rho) <= 1e-9 * (own + np.abs(Jn) @ lam)))
+        return float(np.max(np.abs(rho) / np.maximum(own + np.abs(Jn) @ lam, 1e-300)))
 
     def _solve_eq(
-        self, c: np.ndarray, W: list[int], Bl: list[int], Bu: list[int], at: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool] | None:
+        self,
+        c: np.ndarray,
+        W: list[int],
+        Bl: list[int],
+        Bu: list[int],
+        at: np.ndarray,
+        lead: int = -1,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, set[int]] | None:
         """Solve the KKT system with rows ``W`` as equalities and bounds ``Bl``/``Bu`` fixed.
 
-        Returns ``(v, row multipliers (len(W),), gradient Q v + f - M_W^T lam, whether W was
-        imposed)`` or None. Linearly dependent rows of ``W`` are dropped (multiplier 0) and the
-        rest re-solved; with every variable fixed, ``W`` is not imposed (only checked).
+        Returns ``(v, row multipliers (len(W),), gradient Q v + f - M_W^T lam, the rows
+        imposed)`` or None. Linearly dependent rows of ``W`` are dropped (multiplier 0): the
+        row ``lead`` is kept first, then the rows in the order of their distance at ``at``
+        (the most violated first), so that of two parallel rows with different offsets the
+        binding one is imposed. With every variable fixed, ``W`` is not imposed (only checked).
         """
         nv = self.nv
         Q, f, M, S = self.Q, self.f, self.M, self.S
@@ -461,12 +601,20 @@ class KKT:
         nf = F.size
         Wa = np.array(W, dtype=np.intp)
         lam = np.zeros(len(W))
+        imposed: set[int] = set()
         if nf:
+            # centre on the current iterate ``at`` (its free entries): the equalities'
+            # right-hand side is then the iterate's residual, and no digit of the answer is
+            # lost to the size of the correction or of the nominal
+            vref = v.copy()
+            vref[F] = np.minimum(np.maximum(at[F], self.lo[F]), self.hi[F])
             MF = M[np.ix_(Wa, F)] * S[F] if W else np.zeros((0, nf))
             nrm = np.abs(MF).max(axis=1) if W else np.zeros(0)
             keep = np.flatnonzero(nrm > 0.0)  # a row no free variable moves: not imposed
-            if keep.size < len(W):
-                MF, nrm = MF[keep], nrm[keep]
+            if keep.size > 1:
+                dist = (c[Wa[keep]] + M[Wa[keep]] @ vref) / nrm[keep]
+                keep = keep[np.lexsort((dist, Wa[keep] != lead))]
+            MF, nrm = MF[keep], nrm[keep]
             MF /= nrm[:, None]
             if keep.size > 1:
                 ind = _independent(MF)
@@ -474,13 +622,9 @@ class KKT:
                     keep, MF, nrm = keep[ind], MF[ind], nrm[ind]
             R = 1.0 / nrm
             rows = Wa[keep] if W else Wa
+            imposed = set(rows.tolist())
             nw = rows.size
             SF = S[F]
-            # centre on the current iterate ``at`` (its free entries): the equalities'
-            # right-hand side is then the iterate's residual, and no digit of the answer is
-            # lost to the size of the correction or of the nominal
-            vref = v.copy()
-            vref[F] = np.minimum(np.maximum(at[F], self.lo[F]), self.hi[F])
             Qs = SF[:, None] * Q[np.ix_(F, F)] * SF[None, :]
             # null-space method: MF^T = [Y Z] [R_; 0]; a nominal's huge pull along the rows'
             # normals then never mixes into the step along the rows
@@ -521,7 +665,7 @@ class KKT:
         g = Q @ v + f
         if W:
             g -= M[Wa].T @ lam
-        return v, lam, g, bool(nf)
+        return v, lam, g, imposed
 
 
 def farkas_margin(
@@ -560,6 +704,51 @@ def infeasibility_certified(
     """Whether ``y >= 0`` proves that no ``v`` in ``[lo, hi]`` satisfies ``M v + c >= 0``
     (:func:`farkas_margin` with ``a`` zero within ``1e-12`` of ``|M|^T y``)."""
     return farkas_margin(M, c, lo, hi, y) > 0.0
+
+
+def least_violation_lsq(
+    M: np.ndarray, c: np.ndarray, n: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray | None:
+    """A minimiser ``v`` of ``sum_i (max(0, -(M_i v + c_i)) / n_i)^2`` over ``lo <= v <= hi``.
+
+    With a slack ``p_i >= 0`` per row it is the bounded linear least squares
+    ``min sum_i ((M_i v + c_i) / n_i - p_i)^2`` (at its optimum ``p_i`` closes every satisfied
+    row and is 0 on the violated ones), solved by the bounded-variable active-set method
+    (BVLS, scipy), which ends with an exact (minimum-norm) least-squares solve on its free set:
+    the point nearest the origin, whose rows have the smallest terms. The columns are
+    equilibrated; variables fixed by ``lo == hi`` are eliminated first.
+
+    Args:
+        M: Rows, shape (nr, nv). c: offsets, shape (nr,). n: row weights, shape (nr,), > 0.
+        lo, hi: Bounds of v, shape (nv,) (``-inf`` / ``inf`` allowed).
+
+    Returns:
+        ``v`` of shape (nv,) within the bounds, or None when BVLS did not converge.
+    """
+    from scipy.optimize import lsq_linear
+
+    nr, nv = M.shape
+    fixed = lo >= hi
+    F = np.flatnonzero(~fixed)
+    v = np.where(fixed, lo, 0.0)
+    Mn = M / n[:, None]
+    b = -c / n
+    if fixed.any():
+        b = b - Mn[:, fixed] @ lo[fixed]
+    col = np.linalg.norm(Mn[:, F], axis=0)
+    S = np.where(col > 0.0, 1.0 / np.where(col > 0.0, col, 1.0), 1.0)
+    B = np.hstack([Mn[:, F] * S, -np.eye(nr)])
+    xlo = np.concatenate([lo[F] / S, np.zeros(nr)])
+    xhi = np.concatenate([hi[F] / S, np.full(nr, np.inf)])
+    try:
+        res = lsq_linear(B, b, bounds=(xlo, xhi), method="bvls", tol=1e-13, max_iter=50 * (nv + nr))
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    x = np.asarray(res.x, dtype=np.float64)
+    if res.status < 1 or not np.all(np.isfinite(x)):
+        return None
+    v[F] = np.minimum(np.maximum(x[: F.size] * S, lo[F]), hi[F])
+    return v
 
 
 def _independent(A: np.ndarray) -> np.ndarray:
