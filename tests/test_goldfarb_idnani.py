@@ -297,11 +297,15 @@ def test_least_violating_point_on_a_bound_the_priced_point_only_nears():
     centre at -1.5e10 rounded it to 0.49999809: not least-violating by 2.5e-6 relative."""
     from qp_cases import make_case, problems, reference
 
+    from cbfkit.qp.backends import NATIVE
+
     case = make_case([[1.0]], [-2.0], [-1.5e10], lo=-np.inf, hi=0.5)
-    res = case.filter("goldfarb_idnani").solve(case.state())
-    assert res.status is cbfkit.Status.INFEASIBLE
-    assert res.u.tolist() == [0.5]
-    assert problems(case, res, reference(case)) == []
+    # every native backend: the general phase's phase-1 point had the same rounding
+    for solver in (s for s in NATIVE if s in cbfkit.solvers()):
+        res = case.build(solver).solve(case.state())
+        assert res.status is cbfkit.Status.INFEASIBLE, solver
+        assert res.u.tolist() == [0.5], solver
+        assert problems(case, res, reference(case)) == [], solver
 
 
 def test_void_row_beside_rows_the_least_squares_point_meets():

@@ -368,13 +368,34 @@ class QPSolver:
             if not self.layout.na:
                 v1 = self._polish_lv(A, c, v1)
             z1 = np.minimum(np.maximum(self._canonical(v1), cn.lb), cn.ub)
-            if lsq_optimal(cn.G, cn.h, cn.lb, cn.ub, z1):
+            # at its bounds exactly: the map back from a far centre rounds them (u <= 0.5 from
+            # k = -1.5e10 came back as 0.49999809, least-violating in the canonical units only)
+            K = self.kkt
+            v1 = np.where(z1 <= cn.lb, K.lo, np.where(z1 >= cn.ub, K.hi, v1))
+            if lsq_optimal(cn.G, cn.h, cn.lb, cn.ub, z1) and self._lsq_optimal_in_rows(c, v1):
                 return v1, False
         ve = self._exact_lv(c)
         if ve is not None:
             return ve, True
         log.append("exact least-violation phase: no answer")
         return (v1 if v1 is not None else self._reference_lv(log)), False
+
+    def _lsq_optimal_in_rows(self, c: np.ndarray, v: np.ndarray) -> bool:
+        """:func:`lsq_optimal` in the rows' own units: the gradient of the summed squared
+        whitened violations ``sum_i (viol_i / n_i)^2`` vanishes on the free entries of ``v`` and
+        points out of the box at its bounds, each entry against its own terms."""
+        K, n = self.kkt, self.canon.n
+        w = self._violations(c, v) / (n * n)
+        g = K.M.T @ w
+        tol = 1e-9 * (np.abs(K.M).T @ w)
+        at_lo, at_hi = v <= K.lo, v >= K.hi
+        free = ~(at_lo | at_hi)
+        lo_only, hi_only = at_lo & ~at_hi, at_hi & ~at_lo
+        return not (
+            np.any(np.abs(g[free]) > tol[free])
+            or np.any(g[lo_only] > tol[lo_only])
+            or np.any(g[hi_only] < -tol[hi_only])
+        )
 
     def _violations(self, c: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Each row's violation at ``v`` [row units]; a void row's is fixed by its offset."""
