@@ -8,9 +8,13 @@ auxiliary columns, :func:`infeasible_step` does the whole link in one compiled c
 1. **Least violation.** In the canonical form (rows of unit norm), the QP with every row
    given a violation ``sigma_i >= 0`` priced at ``rho / 2 sigma_i^2`` is definite, and the
    same dual active-set solve answers it. For large ``rho`` its point minimises the summed
-   squared violations first and the QP's cost second; it is accepted only when it meets the
-   least-squares optimality conditions to ``LSQ_RTOL`` of each column's terms (the test the
-   pipeline applies to any phase-1 point); otherwise ``rho`` is raised and the solve repeated.
+   squared violations first and the QP's cost second. Its point, then the same point with
+   the bounds it nears taken as reached, then the QP re-solved with only the violations beyond
+   the price's resolution relaxed, is accepted when it meets the least-squares optimality
+   conditions to ``LSQ_RTOL`` of each column's terms (the test the pipeline applies to any
+   phase-1 point), in the canonical units and in the rows' own; otherwise ``rho`` is raised and
+   the solve repeated. The violated rows' violations are then made exact by their least squares
+   (one residual, whatever the solution).
 2. **Certificate.** The violations, in the rows' own units, give Farkas multipliers
    ``y_i = viol_i / n_i^2``; where a column has no bound on the side the combination points to,
    ``y`` is first projected onto the combinations that leave it at zero. The step is INFEASIBLE
