@@ -459,6 +459,26 @@ def test_item9_exact_iteration_converges_beside_parallel_rows(start):
     np.testing.assert_allclose(cert.v, ref.u, rtol=1e-9, atol=1e-12)
 
 
+def test_item9_exact_iteration_passes_a_duplicate_row():
+    """From the least-violating vertex of rows 0, 1 and its duplicate 2, the exact iteration
+    reaches u* = (-1, 0): the duplicate, moved only by rounding, no longer blocks every step
+    (proxqp's steps were FAILED)."""
+    from cbfkit.qp.verify import KKT
+
+    case = make_case(
+        [[-3.0, -3.0], [-3.0, 0.5], [-3.0, 0.5]],
+        [-2.0, -3.0, -3.0],
+        [-3e10, -3e10],
+        lo=[-1.0, -0.5],
+        hi=[1.0, 0.5],
+    )
+    none = np.zeros(0)
+    kkt = KKT(case.P, case.lo, case.hi, np.zeros((case.nb, 0)), none, none, none)
+    cert = kkt.certify(case.k, case.A, case.c, np.array([-20 / 21, 2 / 7]))
+    assert cert is not None
+    np.testing.assert_allclose(cert.v, [-1.0, 0.0], rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("solver", QP_BACKENDS)
 def test_item9_no_failed_whatever_the_phase1_point(monkeypatch, solver):
     """The verified answer does not depend on the least-violation backend's history: with the

@@ -497,6 +497,38 @@ FEASIBLE_REGRESSIONS = {
         [-1 / 3] * 3,
         [0.0] * 4,
     ),
+    # long profile, proxqp (at its iteration limit): FAILED. Rows 1 and 2 are duplicates; from
+    # the vertex the exact iteration's step kept row 1 and the duplicate, moved by rounding
+    # (-1e-6), blocked it at alpha = 0, and the two swapped until the iteration limit
+    "duplicate-rows-at-a-vertex-3e10-nominal": (
+        make_case(
+            [[-3.0, -3.0], [-3.0, 0.5], [-3.0, 0.5]],
+            [-2.0, -3.0, -3.0],
+            [-3e10, -3e10],
+            lo=[-1.0, -0.5],
+            hi=[1.0, 0.5],
+        ),
+        [-1.0, 0.0],
+        [0.0] * 3,
+    ),
+    # long profile, batch, proxqp (claims infeasible): FAILED, the same duplicate-row cycle;
+    # rows 0 and 1 give u1 <= 11/30 with u2 = u3 = -0.5 at their bounds
+    "duplicate-rows-dense-weight-1e10-nominal": (
+        make_case(
+            [[-15.0, -10.0, -30.0], [-15.0, -10.0, -30.0], [-3.0, -3.0, -3.0]],
+            [-14.5, -14.5, -1.0],
+            [3e9, -1e10, -1e10],
+            P=[
+                [0.30405639949369795, -0.006700115629020616, 0.016674490587579662],
+                [-0.006700115629020616, 0.40611912648725784, -0.41793153275351],
+                [0.016674490587579662, -0.41793153275351, 1.7031436367076147],
+            ],
+            lo=[-0.5] * 3,
+            hi=[0.5] * 3,
+        ),
+        [11 / 30, -0.5, -0.5],
+        [0.0] * 3,
+    ),
 }
 
 

@@ -274,7 +274,9 @@ class KKT:
                 Mp = M @ p
                 r = M @ v + c
                 alpha, block = 1.0, None
-                for i in np.flatnonzero(Mp < 0.0):
+                # a row the step moves only by rounding (a duplicate of an imposed row) does
+                # not block it: at its boundary it would block every step at alpha = 0
+                for i in np.flatnonzero(Mp < -1e-12 * (np.abs(M) @ np.abs(p))):
                     if i in imp:  # a row of W dropped as dependent is not held: it may block
                         continue
                     a_i = max(r[i], 0.0) / -Mp[i]
