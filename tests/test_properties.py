@@ -529,6 +529,21 @@ FEASIBLE_REGRESSIONS = {
         [11 / 30, -0.5, -0.5],
         [0.0] * 3,
     ),
+    # long profile, clarabel: the nominal (-1e12, 2e12) is along the normal of u1 - 2 u2 >= 0
+    # (three copies), u* = 0; the vertex (1/9, 1/18) with the row -3 u1 - 3 u2 + 0.5 >= 0 has a
+    # multiplier of -2.5e-14 of its terms, which DUAL_RTOL = 1e-13 (and the degenerate point's
+    # NNLS at 1e-12) accepted: FILTERED 0.11 off. Both tolerances are now 2e-15 (9 ulps)
+    "nominal-along-a-row-normal-2e12": (
+        make_case(
+            [[1.0, -2.0]] * 3 + [[-3.0, -3.0]],
+            [0.0, 0.0, 0.0, 0.5],
+            [-1e12, 2e12],
+            lo=[-1.0, -0.5],
+            hi=[1.0, 0.5],
+        ),
+        [0.0, 0.0],
+        [0.0] * 4,
+    ),
 }
 
 
