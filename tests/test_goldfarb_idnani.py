@@ -326,3 +326,24 @@ def test_void_row_beside_rows_the_least_squares_point_meets():
     assert problems(case, res, reference(case)) == []
     # the compiled link decided it (a fresh filter: its price was 0 before)
     assert flt._solver._lv[3][1] > 0.0
+
+
+def test_rows_nearly_parallel_in_the_metric_are_certified():
+    """Long profile: weights 1e6 / 1e-6 / 1e-6 make two independent rows nearly parallel in
+    the QP's metric (both move u3 almost only). The solver's answer was exact, but the polish
+    solved the rows' Gram matrix (condition squared, 1e12), skipped one row as dependent and
+    refused the answer: FAILED on a feasible QP. It orthogonalises the rows now."""
+    from qp_cases import make_case, problems, reference
+
+    rows = [[-3.0, -3.0, 1.7], [-3.0, -0.5, -3.0], [-3.0, -3.0, 1.7], [-3.0, -3.0, 1.7]]
+    case = make_case(
+        rows,
+        [2.0, 0.3, 2.0, 2.0],
+        [1.7, -3.0, -3.0],
+        P=np.diag([1e6, 1e-6, 1e-6]),
+        lo=[-1.0, -0.5, -1.0],
+        hi=[1.0, 0.5, 1.0],
+    )
+    res = case.build("goldfarb_idnani").solve(case.state())
+    assert res.status is cbfkit.Status.FILTERED
+    assert problems(case, res, reference(case)) == []

@@ -416,79 +416,168 @@ def _solve_on_set(
     keep: np.ndarray,
 ) -> np.ndarray:
     """The KKT solve with rows ``W[:nw]`` as equalities, the free variables ``F[:nf]`` moved
-    from ``start`` (``QF``: the factor of the whitened reduced Hessian, ``g0`` the whitened
-    gradient at ``start``); writes ``v``, returns the rows' multipliers (0 for a row that
-    depends on the others), a view of ``scratch`` (``>= 2 nf + nw (nf + nw + 2)`` floats)."""
+    from ``start`` (``QF``: the Cholesky factor of the whitened reduced Hessian, ``g0`` the
+    whitened gradient at ``start``); writes ``v``, returns the rows' multipliers (0 for a row
+    that depends on the others, ``keep`` False), a view of ``scratch`` (:func:`_set_scratch`
+    floats).
+
+    By orthogonalisation, not by the rows' Gram matrix: the whitened rows are made orthonormal
+    (modified Gram-Schmidt, twice), the rows' equations give the step in their span, the
+    reduced Newton step in their nullspace (a basis completed from the unit vectors) gives the
+    rest, and the multipliers come from the triangular factor. Rows nearly parallel in the
+    QP's metric (a weight of 1e6 beside 1e-6 makes two independent rows so) keep the digits
+    that the Gram matrix, whose condition is the square of theirs, loses.
+    """
     nv = start.shape[0]
     for j in range(nv):
         v[j] = start[j]
     o = 0
-    d = scratch[o : o + nf]
-    o += nf
     lam = scratch[o : o + nw]
     o += nw
-    lam[:] = 0.0
-    if nw > 0:
-        # X = QF^-1 MW^T (nf, nw); K = MW X; lam = K^-1 (X^T g0 - r_W); d = X lam - QF^-1 g0
-        X = scratch[o : o + nf * nw].reshape((nf, nw))
-        o += nf * nw
-        col = scratch[o : o + nf]
-        o += nf
-        for w in range(nw):
-            i = W[w]
-            for ia in range(nf):
-                col[ia] = M[i, F[ia]] * S[F[ia]]
-            _cho_solve(QF, nf, col)
-            for ia in range(nf):
-                X[ia, w] = col[ia]
-        K = scratch[o : o + nw * nw].reshape((nw, nw))
-        o += nw * nw
-        rhs = scratch[o : o + nw]
-        for w1 in range(nw):
-            i1 = W[w1]
-            for w2 in range(nw):
-                t = 0.0
+    B = scratch[o : o + nf * nf].reshape((nf, nf))  # orthonormal rows: the rows' span, then Z
+    o += nf * nf
+    R = scratch[o : o + nw * nw].reshape((nw, nw))
+    o += nw * nw
+    pos = scratch[o : o + nw]  # where each kept row's vector is in B (-1: dependent)
+    o += nw
+    d = scratch[o : o + nf]
+    o += nf
+    gr = scratch[o : o + nf]
+    o += nf
+    t = scratch[o : o + nf]
+    o += nf
+    Hf = scratch[o : o + nf * nf].reshape((nf, nf))
+    o += nf * nf
+    K = scratch[o : o + nf * nf].reshape((nf, nf))
+    for w in range(nw):
+        lam[w] = 0.0
+        pos[w] = -1.0  # rows after the basis is complete depend on the others
+        keep[w] = False
+        for w2 in range(nw):
+            R[w, w2] = 0.0
+    # the whitened reduced Hessian L L^T
+    for ia in range(nf):
+        for ib in range(nf):
+            h = 0.0
+            for kk in range(min(ia, ib) + 1):
+                h += QF[ia, kk] * QF[ib, kk]
+            Hf[ia, ib] = h
+    # orthonormal basis of the rows' span (R: the rows' coordinates in it), then of the rest
+    nb = 0
+    nspan = 0
+    for w in range(nw + nf):
+        for ia in range(nf):
+            if w < nw:
+                B[nb, ia] = M[W[w], F[ia]] * S[F[ia]]
+            else:
+                B[nb, ia] = 1.0 if ia == w - nw else 0.0
+        norm0 = 0.0
+        for ia in range(nf):
+            norm0 += B[nb, ia] * B[nb, ia]
+        norm0 = math.sqrt(norm0)
+        for _pass in range(2):  # twice: orthogonal to rounding
+            for b in range(nb):
+                dot = 0.0
                 for ia in range(nf):
-                    t += M[i1, F[ia]] * S[F[ia]] * X[ia, w2]
-                K[w1, w2] = t
-            t = 0.0
+                    dot += B[b, ia] * B[nb, ia]
+                if w < nw and b < nspan:
+                    R[b, w] += dot
+                for ia in range(nf):
+                    B[nb, ia] -= dot * B[b, ia]
+        norm = 0.0
+        for ia in range(nf):
+            norm += B[nb, ia] * B[nb, ia]
+        norm = math.sqrt(norm)
+        independent = norm0 > 0.0 and norm > 1e-10 * norm0
+        if w < nw:
+            keep[w] = independent
+            pos[w] = nb if independent else -1.0
+        if not independent:
+            continue
+        for ia in range(nf):
+            B[nb, ia] /= norm
+        if w < nw:
+            R[nb, w] = norm
+        nb += 1
+        if w < nw:
+            nspan = nb
+        if nb == nf:
+            break
+    # the step in the rows' span: the kept rows' equations, lower triangular in that basis
+    for ia in range(nf):
+        d[ia] = 0.0
+    for w in range(nw):
+        if pos[w] < 0.0:
+            continue
+        b = int(pos[w])
+        i = W[w]
+        rw = -c[i]
+        for j in range(nv):
+            rw -= M[i, j] * start[j]
+        for b2 in range(b):
+            rw -= R[b2, w] * t[b2]
+        t[b] = rw / R[b, w]
+    for b in range(nspan):
+        for ia in range(nf):
+            d[ia] += t[b] * B[b, ia]
+    # the reduced Newton step in the nullspace: Z^T H Z t = -Z^T (g0 + H d)
+    nz = nb - nspan
+    for ia in range(nf):
+        g = g0[ia]
+        for ib in range(nf):
+            g += Hf[ia, ib] * d[ib]
+        gr[ia] = g
+    if nz > 0:
+        for a in range(nz):
+            tz = 0.0
             for ia in range(nf):
-                t += X[ia, w1] * g0[ia]
-            rw = c[i1]
-            for j in range(nv):
-                rw += M[i1, j] * start[j]
-            rhs[w1] = t - rw
-        _cholesky_skip(K, nw, keep)
-        for w in range(nw):
-            if not keep[w]:
-                rhs[w] = 0.0
-        _cho_solve(K, nw, rhs)
-        for w in range(nw):
-            lam[w] = rhs[w]
+                tz += B[nspan + a, ia] * gr[ia]
+            t[a] = -tz
+            for b in range(nz):
+                kk = 0.0
+                for ia in range(nf):
+                    hz = 0.0
+                    for ib in range(nf):
+                        hz += Hf[ia, ib] * B[nspan + b, ib]
+                    kk += B[nspan + a, ia] * hz
+                K[a, b] = kk
+        if _cholesky(K, nz):
+            _cho_solve(K, nz, t)
+            for a in range(nz):
+                for ia in range(nf):
+                    d[ia] += t[a] * B[nspan + a, ia]
+    # the multipliers: H d + g0 = Mw^T lam, i.e. R lam = B_span (H d + g0), back substitution
+    for ia in range(nf):
+        g = g0[ia]
+        for ib in range(nf):
+            g += Hf[ia, ib] * d[ib]
+        gr[ia] = g
+    for w in range(nw - 1, -1, -1):
+        if pos[w] < 0.0:
+            continue
+        b = int(pos[w])
+        beta = 0.0
         for ia in range(nf):
-            d[ia] = g0[ia]
-        _cho_solve(QF, nf, d)
-        for ia in range(nf):
-            t = -d[ia]
-            for w in range(nw):
-                t += X[ia, w] * lam[w]
-            d[ia] = t
-    else:
-        for ia in range(nf):
-            d[ia] = g0[ia]
-        _cho_solve(QF, nf, d)
-        for ia in range(nf):
-            d[ia] = -d[ia]
+            beta += B[b, ia] * gr[ia]
+        for w2 in range(w + 1, nw):
+            if pos[w2] >= 0.0:
+                beta -= R[b, w2] * lam[w2]
+        lam[w] = beta / R[b, w]
     for ia in range(nf):
         ja = F[ia]
         v[ja] += S[ja] * d[ia]
     return lam
 
 
+def _set_scratch(nr: int, nv: int) -> int:
+    """Floats :func:`_solve_on_set` uses for ``nr`` rows and ``nv`` variables."""
+    return 2 * nr + nr * nr + 3 * nv * nv + 3 * nv
+
+
 def certify_scratch(nr: int, nv: int) -> tuple[np.ndarray, np.ndarray]:
     """The float and integer scratch of :func:`certify_into` for ``nr`` rows, ``nv`` variables."""
     return (
-        np.empty(2 * nr * nv + nv * nv + nr * nr + 8 * nv + 6 * nr + 8),
+        np.empty(2 * nr * nv + 4 * nv * nv + nr * nr + 8 * nv + 6 * nr + 8),
         np.empty(2 * nr + 2 * nv, dtype=np.int64),
     )
 
@@ -517,7 +606,7 @@ def certify_fast(
         that failed: the general iteration of :class:`cbfkit.qp.verify.KKT` decides).
     """
     nr, nv = dims[1], dims[0] + dims[2]
-    fs = np.empty(2 * nr * nv + nv * nv + nr * nr + 8 * nv + 6 * nr + 8)
+    fs = np.empty(2 * nr * nv + 4 * nv * nv + nr * nr + 8 * nv + 6 * nr + 8)
     ins = np.empty(2 * nr + 2 * nv, dtype=np.int64)
     return certify_into(k, A, c, v0, kc, dims, v, act, fs, ins)
 
