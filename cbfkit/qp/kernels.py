@@ -459,8 +459,8 @@ def _solve_on_set(
     for ia in range(nf):
         for ib in range(nf):
             h = 0.0
-            for kk in range(min(ia, ib) + 1):
-                h += QF[ia, kk] * QF[ib, kk]
+            for kq in range(min(ia, ib) + 1):
+                h += QF[ia, kq] * QF[ib, kq]
             Hf[ia, ib] = h
     # orthonormal basis of the rows' span (R: the rows' coordinates in it), then of the rest
     nb = 0
