@@ -581,3 +581,30 @@ def test_interval_least_violating_under_a_tiny_contradiction(solver):
     case = make_case([[-3.0], [3.0]], [-1.0, 0.999997], [-3.0], P=[[10.0]])
     res = solve_case(case, solver)
     assert problems(case, res, reference(case)) == []
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="open (long profile): the general iteration's equality solve leaves the free "
+    "stationarity of a 1e-6-weighted input (in no row) 1.2e-5 off its own terms beside a "
+    "1e6-weighted one, and free variables' stationarity is not re-checked",
+)
+def test_free_input_beside_a_heavy_one_is_exact():
+    """u1 (weight 1e-6) is in no row, so u1* = k1 = -3 exactly; osqp, piqp and proxqp returned
+    FILTERED u1 = -2.99996 (3.8e-5 off) from the exact iteration started at the nominal."""
+    case = make_case(
+        [[0.0, 0.3, -0.5], [0.0, 0.3, -0.5], [0.0, -3.0, -3.0]],
+        [-3.0, -3.0, -3.0],
+        [-3.0, -3.0, -3.0],
+        P=np.diag([1e-6, 1e-6, 1e6]),
+    )
+    ref = reference(case)
+    np.testing.assert_allclose(ref.u, [-3.0, 3.125, -4.125], rtol=1e-12)
+    found: list[str] = []
+    for solver in SOLVERS:
+        if case.applies(solver):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
+                res = case.build(solver).solve(case.state())
+            found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+    assert not found, "\n".join(found)
