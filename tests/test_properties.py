@@ -583,15 +583,11 @@ def test_interval_least_violating_under_a_tiny_contradiction(solver):
     assert problems(case, res, reference(case)) == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open (long profile): the general iteration's equality solve leaves the free "
-    "stationarity of a 1e-6-weighted input (in no row) 1.2e-5 off its own terms beside a "
-    "1e6-weighted one, and free variables' stationarity is not re-checked",
-)
 def test_free_input_beside_a_heavy_one_is_exact():
-    """u1 (weight 1e-6) is in no row, so u1* = k1 = -3 exactly; osqp, piqp and proxqp returned
-    FILTERED u1 = -2.99996 (3.8e-5 off) from the exact iteration started at the nominal."""
+    """Long profile: u1 (weight 1e-6) is in no row, so u1* = k1 = -3 exactly; osqp, piqp and
+    proxqp returned FILTERED u1 = -2.99996 (3.8e-5 off) from the exact iteration started at the
+    nominal: its equality solve kept the rounding of the gradient at a far centre. It is now
+    refined once more centred on the answer (1.5e-7 off, allowed 1e-6)."""
     case = make_case(
         [[0.0, 0.3, -0.5], [0.0, 0.3, -0.5], [0.0, -3.0, -3.0]],
         [-3.0, -3.0, -3.0],

@@ -684,7 +684,10 @@ class KKT:
                     return None
                 vF = vref[F] + SF * y
                 far = float(np.abs(vref[F]).max(initial=0.0))
-                if far <= 4.0 * float(np.abs(vF).max(initial=0.0)) or not np.any(SF * y):
+                near = far <= 4.0 * float(np.abs(vF).max(initial=0.0))
+                # once more centred on the answer (the gradient there, not at a far centre: a
+                # 1e-6-weighted input beside a 1e6 one kept 1e-5 of its gradient's rounding)
+                if (near and _refine > 0) or not np.any(SF * y):
                     break
                 vref[F] = vF
             v[F] = vF
