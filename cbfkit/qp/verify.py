@@ -76,8 +76,9 @@ FEAS_RTOL = 1e-9
 DUAL_RTOL = 2e-15
 #: A stationarity equation holds (at a degenerate point, by NNLS) when its residual is within
 #: STAT_RTOL of its own terms. Both tolerances are 9 ulps: a multiplier wrong by d of its terms
-#: moves the optimum by about 2 d |k| (a nominal k), so 1e-13 let a vertex 0.11 from the optimum
-#: pass under |k| = 2e12, where the data fix the optimum only to a few ulps of |k|.
+#: moves the optimum by about ``2 d |k|`` (a nominal ``k``), so 1e-13 let a vertex 0.11 from the
+#: optimum pass under ``|k| = 2e12``, where the data fix the optimum only to a few ulps of
+#: ``|k|``.
 STAT_RTOL = 2e-15
 #: A backend answer's row is read as active within this fraction of the row's terms.
 ACTIVE_RTOL = 1e-6
