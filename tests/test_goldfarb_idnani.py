@@ -347,3 +347,26 @@ def test_rows_nearly_parallel_in_the_metric_are_certified():
     res = case.build("goldfarb_idnani").solve(case.state())
     assert res.status is cbfkit.Status.FILTERED
     assert problems(case, res, reference(case)) == []
+
+
+def test_a_definite_qp_another_backend_cannot_certify_is_answered_by_the_exact_solver():
+    """Long profile: on the weights 1e6 / 1e-6 / 1e-6 case DAQP claims infeasibility and its
+    chain certifies nothing (FAILED on a feasible QP). For a definite QP the last links include
+    cbfkit's exact dual active-set solver on the same canonical data, verified like any answer,
+    with the one-time warning that another solver answered."""
+    from qp_cases import make_case, problems, reference
+
+    rows = [[-3.0, -3.0, 1.7], [-3.0, -0.5, -3.0], [-3.0, -3.0, 1.7], [-3.0, -3.0, 1.7]]
+    case = make_case(
+        rows,
+        [2.0, 0.3, 2.0, 2.0],
+        [1.7, -3.0, -3.0],
+        P=np.diag([1e6, 1e-6, 1e-6]),
+        lo=[-1.0, -0.5, -1.0],
+        hi=[1.0, 0.5, 1.0],
+    )
+    flt = case.build("daqp")
+    with pytest.warns(cbfkit.CBFKitWarning, match=r"'daqp' gave no verified answer.*another"):
+        res = flt.solve(case.state())
+    assert res.status is cbfkit.Status.FILTERED
+    assert problems(case, res, reference(case)) == []

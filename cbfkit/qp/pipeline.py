@@ -110,6 +110,7 @@ class QPSolver:
         # the compiled least-violation link (cbfkit.qp.least_violation): a definite QP solved
         # by the compiled backend, without auxiliary columns
         self._lv: tuple[np.ndarray, ...] | None = None
+        self._rescuer: Any = None  # the exact dual active-set solver, built on first need
         J0 = getattr(self.backend, "J0", None)
         if J0 is not None and not layout.na:
             from .least_violation import scratch
@@ -176,7 +177,51 @@ class QPSolver:
             res = self._least_violation(k, A, c, t0, iters, log)
             if res is not None:
                 return res
+        res = self._rescue(k, A, c, t0, iters, log)
+        if res is not None:
+            return res
         return self._reference(k, A, c, t0, iters, log)
+
+    def _rescue(
+        self, k: np.ndarray, A: np.ndarray, c: np.ndarray, t0: float, iters: int, log: list[str]
+    ) -> QPResult | None:
+        """For a definite QP whose backend's chain found nothing: cbfkit's exact dual
+        active-set solver on the same canonical data, and its compiled least-violation link,
+        verified like any answer (None when it is not this filter's backend already, the QP is
+        not definite, or nothing verified)."""
+        if self._lv is not None or self.layout.na or self._rescuer is False:
+            return None
+        if self._rescuer is None:
+            from .backends import make
+
+            try:
+                self._rescuer = make("goldfarb_idnani", self.canon.H, self.nr)
+            except (ValueError, SolverError):
+                self._rescuer = False
+                return None
+        cn = self.canon
+        cn.fill(k, A, c)  # the chain may have relaxed it
+        cn.uncap()
+        if cn.any_void_bad:
+            return None
+        z, _y, outcome, _raw, it, _dt = self._rescuer.attempt(cn.q, cn.G, cn.h, cn.lb, cn.ub)
+        iters += it
+        if outcome == base.SOLVED:
+            cert = self.kkt.certify_z(k, A, c, z, cn)  # type: ignore[arg-type]
+            if cert is not None and rows_hold(A, self._E, c, cert.v, ROUND_RTOL):
+                log.append("answered by goldfarb_idnani (exact dual active set), verified")
+                self._warn_once(log)
+                return self._result(cert, Status.FILTERED, iters, t0)
+        elif outcome == base.CLAIMS_INFEASIBLE:
+            from .least_violation import scratch
+
+            self._lv = (self._rescuer.J0, *scratch(cn.nz, self.nr), np.zeros(3))
+            try:
+                res = self._infeasible_compiled(k, A, c, t0, iters, "; ".join(log))
+            finally:
+                self._lv = None
+            return res
+        return None
 
     # --- the slow links ----------------------------------------------------------------------
 
@@ -630,7 +675,8 @@ class QPSolver:
         self._warned = True
         warnings.warn(
             f"backend {self.name!r} gave no verified answer ({'; '.join(log)}); the answer came "
-            "from the reference solver. This warning is issued once per filter: if it recurs, "
+            "from another solver (the reference solver, or cbfkit's exact dual active-set solver "
+            "for a definite QP). This warning is issued once per filter: if it recurs, "
             f"use another solver or tighter options for {self.name!r}.",
             CBFKitWarning,
             stacklevel=4,
