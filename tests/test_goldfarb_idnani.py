@@ -328,15 +328,12 @@ def test_void_row_beside_rows_the_least_squares_point_meets():
     assert flt._solver._lv[3][1] > 0.0
 
 
-def test_rows_nearly_parallel_in_the_metric_are_certified():
-    """Long profile: weights 1e6 / 1e-6 / 1e-6 make two independent rows nearly parallel in
-    the QP's metric (both move u3 almost only). The solver's answer was exact, but the polish
-    solved the rows' Gram matrix (condition squared, 1e12), skipped one row as dependent and
-    refused the answer: FAILED on a feasible QP. It orthogonalises the rows now."""
-    from qp_cases import make_case, problems, reference
+def _metric_parallel_case():
+    """Weights 1e6 / 1e-6 / 1e-6: two independent rows nearly parallel in the QP's metric."""
+    from qp_cases import make_case
 
     rows = [[-3.0, -3.0, 1.7], [-3.0, -0.5, -3.0], [-3.0, -3.0, 1.7], [-3.0, -3.0, 1.7]]
-    case = make_case(
+    return make_case(
         rows,
         [2.0, 0.3, 2.0, 2.0],
         [1.7, -3.0, -3.0],
@@ -344,6 +341,16 @@ def test_rows_nearly_parallel_in_the_metric_are_certified():
         lo=[-1.0, -0.5, -1.0],
         hi=[1.0, 0.5, 1.0],
     )
+
+
+def test_rows_nearly_parallel_in_the_metric_are_certified():
+    """Long profile: weights 1e6 / 1e-6 / 1e-6 make two independent rows nearly parallel in
+    the QP's metric (both move u3 almost only). The solver's answer was exact, but the polish
+    solved the rows' Gram matrix (condition squared, 1e12), skipped one row as dependent and
+    refused the answer: FAILED on a feasible QP. It orthogonalises the rows now."""
+    from qp_cases import problems, reference
+
+    case = _metric_parallel_case()
     res = case.build("goldfarb_idnani").solve(case.state())
     assert res.status is cbfkit.Status.FILTERED
     assert problems(case, res, reference(case)) == []
@@ -354,17 +361,9 @@ def test_a_definite_qp_another_backend_cannot_certify_is_answered_by_the_exact_s
     chain certifies nothing (FAILED on a feasible QP). For a definite QP the last links include
     cbfkit's exact dual active-set solver on the same canonical data, verified like any answer,
     with the one-time warning that another solver answered."""
-    from qp_cases import make_case, problems, reference
+    from qp_cases import problems, reference
 
-    rows = [[-3.0, -3.0, 1.7], [-3.0, -0.5, -3.0], [-3.0, -3.0, 1.7], [-3.0, -3.0, 1.7]]
-    case = make_case(
-        rows,
-        [2.0, 0.3, 2.0, 2.0],
-        [1.7, -3.0, -3.0],
-        P=np.diag([1e6, 1e-6, 1e-6]),
-        lo=[-1.0, -0.5, -1.0],
-        hi=[1.0, 0.5, 1.0],
-    )
+    case = _metric_parallel_case()
     flt = case.build("daqp")
     with pytest.warns(cbfkit.CBFKitWarning, match=r"'daqp' gave no verified answer.*another"):
         res = flt.solve(case.state())

@@ -107,6 +107,20 @@ def _farkas(
 
 
 @_jit
+def _off_kkt(g: float, tol: float, at_lo: bool, at_hi: bool) -> bool:
+    """Whether a variable's gradient ``g`` breaks the optimality conditions of a minimisation
+    beyond ``tol``: nonzero where the variable is free, negative at its lower bound, positive
+    at its upper one (a fixed variable, at both, takes any)."""
+    if at_lo and at_hi:
+        return False
+    if at_lo:
+        return g < -tol
+    if at_hi:
+        return g > tol
+    return abs(g) > tol
+
+
+@_jit
 def _lsq_need(
     G: np.ndarray,
     h: np.ndarray,
@@ -422,11 +436,8 @@ def infeasible_step(
             i = S[w]
             g += A[i, j] * y[i]
             size += abs(A[i, j]) * y[i]
-        tol = LSQ_RTOL * size
-        at_lo, at_hi = v0[j] <= lo[j], v0[j] >= hi[j]
-        if (at_lo and not at_hi and g > tol) or (at_hi and not at_lo and g < -tol):
-            return NOT_LEAST
-        if not at_lo and not at_hi and abs(g) > tol:
+        # g is minus the gradient of the squared violations
+        if _off_kkt(-g, LSQ_RTOL * size, v0[j] <= lo[j], v0[j] >= hi[j]):
             return NOT_LEAST
     met = True  # no row at its boundary beside the violated ones (they would bind the polish)
     for i in range(nr):
@@ -522,11 +533,7 @@ def infeasible_step(
         for i in range(nr):
             g += G[i, j] * y1[i]
             size += abs(G[i, j]) * y1[i]
-        tol = LSQ_RTOL * size
-        at_lo, at_hi = x1[j] <= lb[j], x1[j] >= ub[j]
-        if (at_hi and not at_lo and g > tol) or (at_lo and not at_hi and g < -tol):
-            return NOT_CERTIFIED
-        if not at_lo and not at_hi and abs(g) > tol:
+        if _off_kkt(g, LSQ_RTOL * size, x1[j] <= lb[j], x1[j] >= ub[j]):
             return NOT_CERTIFIED
     for i in range(nr):  # the relaxed rows hold at v0, in the rows' units
         r = c2[i]
