@@ -56,6 +56,9 @@ ROW_RTOL = 1e-6
 #: which problems() adds the nominal's own float64 precision (8 ulps of |k|): the answer is then
 #: the exact optimum for a nominal within 8 ulps of the given one (backward stable).
 U_RTOL = 1e-6
+#: The data perturbation, in ulps of each term, within which an answer off the exact optimum
+#: is still the exact optimum of the perturbed QP (:func:`backward_optimal`).
+BACKWARD_ULPS = 16
 
 
 # --- rows filters ------------------------------------------------------------------------------
@@ -478,6 +481,86 @@ def _marginal(case: Case, ref: Reference) -> bool:
     return math.sqrt(ref.violation) <= ROW_RTOL * _row_scale(case)
 
 
+def backward_optimal(case: Case, u, sigma=None) -> bool:
+    """Whether ``u`` (with slacks ``sigma``) is the exact optimum of the case's QP with its data
+    perturbed by at most :data:`BACKWARD_ULPS` ulps of each term: the backward-stability
+    criterion of floating-point QP solvers, for problems whose optimum the float data do not
+    fix (a row within one ulp of a multiple of another, or rows whose multipliers' terms are
+    1e11 times the cost gradient they balance, can move the exact optimum by O(1)).
+
+    Checked independently of cbfkit, in exact arithmetic: every row holds to the perturbation
+    of its terms (``|c_i| + sum_j |A_ij u_j| + sigma_i``), and multipliers exist (found by
+    bounded least squares in float, then checked exactly) with ``lambda_i >= 0`` on the rows
+    active to that perturbation (``lambda_i = rho_i`` on a row relaxed by a positive slack,
+    ``<= rho_i`` on a soft row), the bounds' multipliers of the right sign, and a residual
+    ``2 P (u - k) - A^T lambda - mu`` within the perturbation of each column's terms
+    (``2 |P| (|u - k| + |k|) + |A|^T lambda``).
+    """
+    from scipy.optimize import lsq_linear
+
+    tau = BACKWARD_ULPS * np.finfo(float).eps
+    u = np.asarray(u, dtype=float)
+    m, nb = case.m, case.nb
+    rho = case.rho if case.rho is not None else np.full(nb, INF)
+    soft = np.isfinite(rho)
+    s = np.where(soft, np.zeros(nb) if sigma is None else np.asarray(sigma, float), 0.0)
+    if np.any(s < 0) or np.any(u < case.lo) or np.any(u > case.hi):
+        return False
+    r = case.A @ u + case.c + s
+    terms = np.abs(case.c) + np.abs(case.A) @ np.abs(u) + np.abs(s)
+    if np.any(r < -tau * terms):
+        return False
+    act = np.flatnonzero(r <= tau * terms)
+    if np.any((s > 0) & (r > tau * terms)):
+        return False  # a slack beyond what its row needs costs rho for nothing
+    g = 2.0 * case.P @ (u - case.k)
+    at_lo, at_hi = u <= case.lo, u >= case.hi
+    # unknowns: lambda on the active rows, then mu (>= 0 at lo, <= 0 at hi, free if fixed)
+    cols, lob, upb = [], [], []
+    for i in act:
+        cols.append(case.A[i])
+        fixed = soft[i] and s[i] > 0
+        lob.append(rho[i] if fixed else 0.0)
+        upb.append(rho[i] if fixed else (rho[i] if soft[i] else INF))
+    for j in np.flatnonzero(at_lo | at_hi):
+        e = np.zeros(m)
+        e[j] = 1.0
+        cols.append(e)
+        lob.append(0.0 if not at_hi[j] else -INF)
+        upb.append(0.0 if not at_lo[j] else INF)
+    if cols:
+        J = np.array(cols).T
+        nrm = np.linalg.norm(J, axis=0)
+        lb, ub = np.array(lob) * nrm, np.array(upb) * nrm
+        free = lb < ub
+        x = np.where(free, 0.0, lb)
+        if np.any(free):
+            rhs = g - J[:, ~free] @ (x[~free] / nrm[~free])
+            sol = lsq_linear(
+                J[:, free] / nrm[free], rhs, bounds=(lb[free], ub[free]), method="bvls", tol=1e-15
+            )
+            x[free] = sol.x
+        y = x / nrm
+    else:
+        J, y = np.zeros((m, 0)), np.zeros(0)
+    na = len(act)
+    lam, mu = y[:na], y[na:]
+    # exact residual and tolerance per column
+    F = Fraction
+    uk = [F(float(a)) - F(float(b)) for a, b in zip(u, case.k, strict=True)]
+    for j in range(m):
+        gj = 2 * sum(F(float(case.P[j, q])) * uk[q] for q in range(m))
+        res = gj - sum(F(float(case.A[i, j])) * F(float(lam[w])) for w, i in enumerate(act))
+        res -= sum(F(float(J[j, na + w])) * F(float(mu[w])) for w in range(len(mu)))
+        size = 2 * sum(
+            abs(F(float(case.P[j, q]))) * (abs(uk[q]) + abs(F(float(case.k[q])))) for q in range(m)
+        )
+        size += sum(abs(F(float(case.A[i, j]))) * F(float(lam[w])) for w, i in enumerate(act))
+        if abs(res) > F(tau) * size:
+            return False
+    return True
+
+
 def problems(case: Case, res, ref: Reference | None = None) -> list[str]:
     """What is wrong with ``res`` (a FilterResult) for ``case``; [] when it is right.
 
@@ -519,7 +602,9 @@ def problems(case: Case, res, ref: Reference | None = None) -> list[str]:
         # the optimum moves by up to |dk| when k moves by dk (a projection is non-expansive),
         # so a nominal stored in float64 fixes u* only to a few ulps of |k|: 1e12 -> 1e-4
         data = 8.0 * np.finfo(float).eps * float(np.abs(case.k).max(initial=0.0))
-        if err > U_RTOL * max(1.0, float(np.abs(ref.u).max())) + data:
+        if err > U_RTOL * max(1.0, float(np.abs(ref.u).max())) + data and not backward_optimal(
+            case, u, sigma
+        ):
             out.append(f"{tag}: not optimal, exact u* = {ref.u.tolist()} (error {err:.3g})")
         if case.rho is not None:
             s_err = np.abs(sigma - ref.sigma)

@@ -37,7 +37,16 @@ import pytest
 from conftest import is_tested_backend
 from hypothesis import HealthCheck, Phase, given, note, settings
 from hypothesis import strategies as st
-from qp_cases import OK, Case, alarm, make_case, problems, reference, solve_case
+from qp_cases import (
+    OK,
+    Case,
+    alarm,
+    backward_optimal,
+    make_case,
+    problems,
+    reference,
+    solve_case,
+)
 
 import cbfkit
 
@@ -310,8 +319,57 @@ _A4 = [[0.1, -0.15], [-0.1, 0.15], [2.0, -0.5], [0.003, 0.0]]
 _P7 = np.array([[415.5562568110896, 316.8091238355876], [316.8091238355876, 254.14049261938786]])
 _GAP7 = 1.0 - 29999.993000000002 / 3e4  # the gap between s >= 1 and s <= 0.99999977
 
+#: rows on which the weight diag(1e6, 1e-6, 1e6) makes row 1's metric norm 3.4e-3 beside 3e3:
+#: all three rows are violated at the least-violating point, u2 at its bound -0.5
+_A8 = np.array([[-3.0, -3.0, -3.0], [1.7, 0.0, -3.0], [-0.5, -3.0, 1.0]])
+_C8 = np.array([-3.0, -1.5, -3.0])
+_P8 = np.diag([1e6, 1e-6, 1e6])
+
+
+def _least_squares_at_u2_bound() -> float:
+    """The least violation of ``_A8`` by hand: every row violated, u2 = -0.5, so it is the
+    plain least squares of the normalised rows over (u1, u3). (Their columns are nearly
+    parallel, condition 1e6: the data fix the least-violating u1 = 0.0060346995 only to about
+    1e-10, so the test checks the violation, not the point.)"""
+    n = np.linalg.norm(_A8 / np.sqrt(np.diag(_P8)), axis=1)
+    An, cn = _A8 / n[:, None], _C8 / n
+    x, *_ = np.linalg.lstsq(An[:, [0, 2]], -(cn - 0.5 * An[:, 1]), rcond=None)
+    u = np.array([x[0], -0.5, x[1]])
+    r = An @ u + cn
+    assert np.all(r < 0) and x[0] > -0.5 and x[1] > -0.5  # the assumptions of the derivation
+    return float(r @ r)
+
+
+#: the relaxed QP of a void row 0 >= 6.5: u1 + u2 = -29/3 (row 2 met with equality), u1 from
+#: d/du1 [(u1 + 3)^2 + 1e-6 (-29/3 - u1 + 2)^2] = 0
+_U9 = (-3.0 - 23e-6 / 3) / (1 + 1e-6)
+
 #: name -> (case, the hand-derived least violation, the least-violating input or None)
 REGRESSIONS = {
+    # long profile: the least-violating point violates row 1 by only 8.4e-13 (its metric norm
+    # is 3.4e-3), yet its multiplier is a third of the certificate; the rounding of that
+    # violation left u3's combination at -2.7e-12, read as nonzero, and the projection that
+    # would have zeroed it skipped the column (it has a lower bound): FAILED on every backend
+    "weighted-metric-row-violated-by-8e-13": (
+        make_case(_A8, _C8, [-3.0, -3.0, -3.0], P=_P8, lo=[-0.5] * 3),
+        _least_squares_at_u2_bound(),
+        None,
+    ),
+    # batch, daqp and quadprog (and goldfarb_idnani on a fresh filter): a violated void row
+    # beside row 2 met to 4e-13 (rounding) at the least-violating point; that rounding-sized
+    # violation failed the least-squares test (alone in its columns it must be exactly 0) and
+    # gave the void row's certificate a multiplier of 5e-20 that pointed a column to its
+    # unbounded side: FAILED
+    "void-row-beside-a-row-met-to-rounding": (
+        make_case(
+            [[-3.0, -2.0], [0.0, 0.0], [-3.0, -3.0]],
+            [-21.5, -6.5, -29.0],
+            [-3.0, -2.0],
+            P=np.diag([1.0, 1e-6]),
+        ),
+        6.5**2,
+        [_U9, -29 / 3 - _U9],
+    ),
     # PIQP/ProxQP at their iteration limits in the step and in the least-violation phase; the
     # relaxed QP's only point (u = 0.5, slack 3.75) was lost by the active-set repair
     "slack-hard-row-out-of-bounds-1e8": (
@@ -604,3 +662,83 @@ def test_free_input_beside_a_heavy_one_is_exact():
                 res = case.build(solver).solve(case.state())
             found += [f"{solver}: {p}" for p in problems(case, res, ref)]
     assert not found, "\n".join(found)
+
+
+# --- optima the float data do not fix: backward optimality (qp_cases.backward_optimal) --------
+
+_K3 = np.array([-3.0, -3.0, -3.0])
+_A3 = np.array([-3.0, -3.0, 0.3])
+#: row 1 held with equality (rows 1 and 3 are opposite): the projection of k onto its plane
+_U3 = _K3 - (_A3 @ _K3 - 3.0) / (_A3 @ _A3) * _A3
+_S2 = -29999.95757359313 / 3e4  # u1 + u2 on the hard row's boundary
+
+#: name -> (case, the answer by hand, a direction the data fix the answer least along,
+#: (a step along it that stays backward optimal, one that does not))
+ILL_POSED = {
+    # long profile, every backend: row 4 is 10 x row 1 but for 10 * 0.3 != 3 in binary (a tilt
+    # of 1e-17 of its terms), which in exact arithmetic adds u3 >= 0 on row 1's plane: the
+    # exact optimum of the float data is (-0.5, -0.5, 0), cost 21.5; with row 4 exactly 10 x
+    # row 1 it is the projection _U3 (cost 10.99), which every backend returns
+    "row-within-an-ulp-of-a-multiple": (
+        make_case(
+            [[-3, -3, 0.3], [-3, -3, -3], [3, 3, -0.3], [-30, -30, 3]], [-3, -3, 3, -30], _K3
+        ),
+        _U3,
+        np.array([1.0, -1.0, 0.0]),
+        (1e-15, 1e-9),  # elsewhere the data fix the answer to rounding
+    ),
+    # long profile: the soft row (price 3) and the hard row oppose each other with multipliers
+    # 3 on coefficients 3e4, terms of 1.8e5 beside the cost gradient of 5e-6 they balance; the
+    # split of u1 + u2 = _S2 between the inputs is fixed only by that gradient, so one ulp of
+    # the rows moves it by 2e-5: backends return it 1.5e-6 to 3.6e-6 from the symmetric u*
+    "opposed-rows-under-a-flat-cost": (
+        make_case(
+            [[-3e4, -3e4], [3e4, 3e4]],
+            [-3e4, 29999.95757359313],
+            [-3.0, -3.0],
+            P=1e-6 * np.eye(2),
+            rho=[3.0, INF],
+        ),
+        np.array([_S2 / 2, _S2 / 2]),
+        np.array([1.0, -1.0]),
+        (1e-4, 1e-3),
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(ILL_POSED))
+def test_answers_the_data_do_not_fix_are_backward_optimal(name):
+    """Each case: the hand answer is backward optimal and so is every solver's (problems()
+    accepts it), while the criterion still refuses a scaled answer, the nominal, and a step
+    along the least-fixed direction beyond what 16 ulps of the data allow."""
+    case, u_hand, d, (inside, outside) = ILL_POSED[name]
+    ref = reference(case)
+    assert ref.feasible
+    sigma = (
+        np.where(np.isfinite(case.rho), np.maximum(0.0, -(case.A @ u_hand + case.c)), 0.0)
+        if case.rho is not None
+        else None
+    )
+    assert backward_optimal(case, u_hand, sigma)
+    assert backward_optimal(case, u_hand + inside * d, sigma)
+    assert not backward_optimal(case, u_hand + outside * d, sigma)
+    assert not backward_optimal(case, 1.5 * u_hand, sigma)
+    assert not backward_optimal(case, case.k, sigma)
+    found: list[str] = []
+    for solver in SOLVERS:
+        if case.applies(solver):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
+                res = case.build(solver).solve(case.state())
+            found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+    assert not found, "\n".join(found)
+
+
+def test_backward_optimal_is_strict_where_the_data_fix_the_optimum():
+    """On a well-conditioned QP (u1 + u2 >= 1 from k = 0, u* = (0.5, 0.5)), backward
+    optimality is the exact optimum to rounding: 1e-9 off is refused, in any direction."""
+    case = make_case([[1.0, 1.0]], [-1.0], [0.0, 0.0])
+    u = np.array([0.5, 0.5])
+    assert backward_optimal(case, u)
+    for d in ([1e-9, -1e-9], [1e-9, 1e-9], [-1e-9, 0.0]):
+        assert not backward_optimal(case, u + np.array(d))

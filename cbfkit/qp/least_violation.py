@@ -134,12 +134,14 @@ def _lsq_need(
     """How far ``x`` is from the least-squares optimality conditions of ``min sum_i max(0,
     G_i x - h_i)^2`` over ``lb <= x <= ub``: the worst ratio of a column's gradient (with its
     sign at a bound) to ``LSQ_RTOL`` of its terms; ``<= 1`` when they hold. Writes the
-    violations into ``e``."""
+    violations into ``e`` (a violation within the rounding of its row's terms is none: alone in
+    a column it would need to be exactly zero)."""
     for i in range(nr):
-        r = -h[i]
+        r, sc = -h[i], abs(h[i])
         for j in range(nz):
             r += G[i, j] * x[j]
-        e[i] = max(r, 0.0)
+            sc += abs(G[i, j] * x[j])
+        e[i] = r if r > 8.0 * (nz + 1) * 2.220446049250313e-16 * sc else 0.0
     need = 0.0
     for j in range(nz):
         g, tol = 0.0, 0.0
@@ -423,6 +425,7 @@ def infeasible_step(
         viol[i] = max(-r, 0.0)
         noise = 8.0 * (m + 1) * eps * sc
         y[i] = viol[i] / (n[i] * n[i]) if viol[i] > noise else 0.0
+        e[i] = noise / (n[i] * n[i])  # scratch: how far rounding may move y_i
         if y[i] > 0.0:
             S[ns] = i
             ns += 1
@@ -453,20 +456,42 @@ def infeasible_step(
         _exact_violations(A, c, n, lo, hi, v0, S, ns, viol, K, t, asz, keep)
         for w in range(ns):
             y[S[w]] = viol[S[w]] / (n[S[w]] * n[S[w]])
+    # a row with a negligible share of the combination's terms only spoils it (y = 5e-20 on a
+    # met row beside 6.5 on a violated void row points a column to its unbounded side)
+    total = 0.0
+    for w in range(ns):
+        i = S[w]
+        sc = abs(c[i])
+        for j in range(m):
+            sc += abs(A[i, j] * v0[j])
+        c2[w] = y[i] * sc  # scratch: the row's share
+        total += c2[w]
+    kept = 0
+    for w in range(ns):
+        i = S[w]
+        if c2[w] >= 1e-12 * total:
+            S[kept] = i
+            kept += 1
+        else:
+            y[i] = 0.0
+    ns = kept
     margin = _farkas(A, c, lo, hi, y, 1e-9)
-    # columns the combination must leave at zero: no bound on its side, or rounding-sized
+    # columns the combination must leave at zero: no bound on its side, or within what the
+    # rounding of the violations may move it (a violation of 8e-13 known to 2e-14, beside
+    # violations of 2, leaves the sign of a column's combination to rounding)
     nzc = 0
     for j in range(m):
-        aj, sj = 0.0, 0.0
+        aj, sj, dj = 0.0, 0.0, 0.0
         for w in range(ns):
             i = S[w]
             aj += A[i, j] * y[i]
             sj += abs(A[i, j]) * y[i]
+            dj += abs(A[i, j]) * e[i]
         a[j], asz[j] = aj, sj
         if (
             (aj > 0.0 and not math.isfinite(hi[j]))
             or (aj < 0.0 and not math.isfinite(lo[j]))
-            or (aj != 0.0 and abs(aj) <= 1e-6 * sj)
+            or (aj != 0.0 and abs(aj) <= 1e-6 * sj + dj)
         ):
             Z[nzc] = j
             nzc += 1
@@ -480,35 +505,34 @@ def infeasible_step(
                 Nm[zc, w] = A[i, Z[zc]] / n[i]
         Km = K[: nzc * nzc].reshape((nzc, nzc))
         for z1 in range(nzc):
-            tt = 0.0
-            for w in range(ns):
-                tt += Nm[z1, w] * y[S[w]] * n[S[w]]
-            t[z1] = tt
             for z2 in range(nzc):
                 kk = 0.0
                 for w in range(ns):
                     kk += Nm[z1, w] * Nm[z2, w]
                 Km[z1, z2] = kk
         kernels._cholesky_skip(Km, nzc, keep)
-        for zc in range(nzc):
-            if not keep[zc]:
-                t[zc] = 0.0
-        kernels._cho_solve(Km, nzc, t)
-        ok = True
         for w in range(ns):
-            i = S[w]
-            ww = y[i] * n[i]
-            for zc in range(nzc):
-                ww -= Nm[zc, w] * t[zc]
-            if ww < 0.0:
-                ok = False
-            c2[w] = ww  # scratch: the projected multipliers
-        if ok:
-            for i in range(nr):
-                e[i] = 0.0  # scratch: yp
+            c2[w] = y[S[w]] * n[S[w]]  # scratch: the projected multipliers
+        # twice: the second pass removes what rounding left of the first
+        for _ in range(2):
+            for z1 in range(nzc):
+                tt = 0.0
+                for w in range(ns):
+                    tt += Nm[z1, w] * c2[w]
+                t[z1] = tt if keep[z1] else 0.0
+            kernels._cho_solve(Km, nzc, t)
             for w in range(ns):
-                e[S[w]] = c2[w] / n[S[w]]
-            margin = max(margin, _farkas(A, c, lo, hi, e, 1e-9))
+                ww = c2[w]
+                for zc in range(nzc):
+                    ww -= Nm[zc, w] * t[zc]
+                c2[w] = ww
+        # any y >= 0 is a candidate (the margin decides): a rounding-sized negative left by
+        # the projection (a violated void row beside a met row) is taken as zero
+        for i in range(nr):
+            e[i] = 0.0  # scratch: yp
+        for w in range(ns):
+            e[S[w]] = max(c2[w], 0.0) / n[S[w]]
+        margin = max(margin, _farkas(A, c, lo, hi, e, 1e-9))
     info[0] = margin
     if not margin > LV_RTOL:
         return NO_CERTIFICATE

@@ -362,29 +362,35 @@ class QPSolver:
         # a violation within the rounding of its row's terms carries no information
         noise = 8.0 * (K.nv + 1) * np.finfo(float).eps * row_scale(M, c, v1)
         y = np.where(viol > noise, viol, 0.0) / (n * n)
+        # a row with a negligible share of the combination's terms only spoils it (y = 5e-20
+        # on a met row beside 6.5 on a violated void row points a column to its unbounded side)
+        share = y * row_scale(M, c, v1)
+        y = np.where(share >= 1e-12 * share.sum(), y, 0.0)
         S = np.flatnonzero(y > 0.0)
         if not S.size:
             return 0.0
         plain = farkas_margin(M, c, K.lo, K.hi, y)
         a = M[S].T @ y[S]
         size = np.abs(M[S]).T @ y[S]
+        moved = np.abs(M[S]).T @ (noise[S] / (n[S] * n[S]))  # how far rounding may move a
         # columns whose combination must vanish: no bound on the side a points to, or a
-        # combination of rounding size (which a far bound would otherwise multiply)
+        # combination within rounding (which a far bound would otherwise multiply)
         Z = np.flatnonzero(
             ((a > 0.0) & ~np.isfinite(K.hi))
             | ((a < 0.0) & ~np.isfinite(K.lo))
-            | ((a != 0.0) & (np.abs(a) <= 1e-6 * size))
+            | ((a != 0.0) & (np.abs(a) <= 1e-6 * size + moved))
         )
         if not Z.size:
             return plain
         N = (M[S][:, Z] / n[S, None]).T  # (|Z|, |S|): combinations of the normalised rows
         w = y[S] * n[S]
-        x, *_ = np.linalg.lstsq(N, N @ w, rcond=None)  # the part of w that moves columns Z
-        w = w - x
-        if np.any(w < 0.0):
-            return plain
+        for _ in range(2):  # the second pass removes what rounding left of the first
+            x, *_ = np.linalg.lstsq(N, N @ w, rcond=None)  # the part of w moving columns Z
+            w = w - x
+        # any y >= 0 is a candidate (the margin decides): a rounding-sized negative left by
+        # the projection (a violated void row beside a met row) is taken as zero
         yp = np.zeros_like(y)
-        yp[S] = w / n[S]
+        yp[S] = np.maximum(w, 0.0) / n[S]
         return max(plain, farkas_margin(M, c, K.lo, K.hi, yp))
 
     def _lv_point(self, c: np.ndarray, v: np.ndarray) -> Certified:
@@ -692,8 +698,9 @@ def lsq_optimal(
     """Whether ``z`` (within the bounds) minimises ``0.5 sum_i max(0, G_i z - h_i)^2`` over
     ``lb <= z <= ub`` to rounding: the gradient ``G^T e`` (``e`` the violations) vanishes on
     the free entries and points into the box at the bounds, each entry judged against its
-    own terms ``|G|^T e``."""
-    e = np.maximum(G @ z - h, 0.0)
+    own terms ``|G|^T e`` (a violation within the rounding of its row's terms is none)."""
+    e = G @ z - h
+    e = np.where(e > 8.0 * (z.size + 1) * np.finfo(float).eps * row_scale(G, h, z), e, 0.0)
     g = G.T @ e
     tol = 1e-9 * (np.abs(G).T @ e)
     at_lo, at_hi = z <= lb, z >= ub
