@@ -25,7 +25,8 @@ minimiser within the bounds of ``sum_i (max(0, -(A_i u + c_i)) / ||A_i D^-1||)^2
 
 **Checks.** :func:`problems` lists what is wrong with a result (an empty list when nothing is):
 the safety of ``u`` in each row's *own* units (``|c_i| + sum_j |A_ij u_j|``, never relative to
-the largest correction), optimality against the exact reference, the status, and the
+the largest correction), optimality against the exact reference (or, where the float data do
+not fix the optimum, backward optimality: :func:`backward_optimal`), the status, and the
 least-violating input when INFEASIBLE.
 """
 
@@ -535,11 +536,22 @@ def backward_optimal(case: Case, u, sigma=None) -> bool:
         free = lb < ub
         x = np.where(free, 0.0, lb)
         if np.any(free):
-            rhs = g - J[:, ~free] @ (x[~free] / nrm[~free])
-            sol = lsq_linear(
-                J[:, free] / nrm[free], rhs, bounds=(lb[free], ub[free]), method="bvls", tol=1e-15
-            )
-            x[free] = sol.x
+            # each column's residual over its own tolerance (its terms), so that the residual
+            # goes where the data allow it: once unweighted, then weighted by those terms
+            w = np.ones(m)
+            base = 2.0 * np.abs(case.P) @ (np.abs(u - case.k) + np.abs(case.k))
+            for _ in range(2):
+                rhs = g - J[:, ~free] @ (x[~free] / nrm[~free])
+                sol = lsq_linear(
+                    (J[:, free] / nrm[free]) / w[:, None],
+                    rhs / w,
+                    bounds=(lb[free], ub[free]),
+                    method="bvls",
+                    tol=1e-15,
+                )
+                x[free] = sol.x
+                w = base + np.abs(J[:, : len(act)]) @ (x[: len(act)] / nrm[: len(act)])
+                w = np.maximum(w, 1e-300 + np.max(w, initial=0.0) * 1e-300)
         y = x / nrm
     else:
         J, y = np.zeros((m, 0)), np.zeros(0)
@@ -561,13 +573,93 @@ def backward_optimal(case: Case, u, sigma=None) -> bool:
     return True
 
 
+def backward_infeasible(case: Case) -> bool:
+    """Whether the hard rows and the bounds admit no input once the data are perturbed by at
+    most :data:`BACKWARD_ULPS` ulps of each term: the criterion for an INFEASIBLE answer to a
+    QP that is feasible in exact arithmetic only through a row within an ulp of a multiple of
+    another (its only points 1e13 away, where the rows hold by 1e-16 of their terms).
+
+    A Farkas certificate with the perturbation: multipliers ``y >= 0`` and, per column, a
+    combination ``a'_j`` within the perturbation ``tau sum_i |A_ij| y_i`` of ``a_j = sum_i
+    A_ij y_i``, such that ``y^T c - tau |c|^T y + sum_j max over [lo_j, hi_j] of a'_j u_j < 0``
+    (``a'_j = 0`` where the box is unbounded both ways). Found by a linear program on the
+    normalised rows (at half the perturbation), then checked in exact arithmetic on the data.
+    """
+    from scipy.optimize import linprog
+
+    F = Fraction
+    eps = float(np.finfo(float).eps)
+    tau = BACKWARD_ULPS * eps
+    rho = case.rho if case.rho is not None else np.full(case.nb, INF)
+    hard = np.flatnonzero(~np.isfinite(rho))
+    if not hard.size:
+        return False
+    D = np.sqrt(np.diag(case.P))
+    n = np.linalg.norm(case.A[hard] / D, axis=1)
+    n = np.where(n == 0, 1.0, n)
+    An, cn = case.A[hard] / n[:, None], case.c[hard] / n
+    nh, m = An.shape
+    lo, hi = case.lo, case.hi
+    # variables (y, a', z): minimise y^T c - tau |c|^T y + sum z, z_j >= a'_j at both bounds
+    obj = np.concatenate([cn - 0.5 * tau * np.abs(cn), np.zeros(m), np.ones(m)])
+    rows, rhs = [], []
+    bnd = [(0, None)] * nh
+    abnd, zbnd = [], []
+    for j in range(m):
+        for sgn in (1.0, -1.0):  # |a'_j - a_j| <= tau/2 s_j
+            r = np.zeros(nh + 2 * m)
+            r[:nh] = -sgn * An[:, j] - 0.5 * tau * np.abs(An[:, j])
+            r[nh + j] = sgn
+            rows.append(r)
+            rhs.append(0.0)
+        for side in (lo[j], hi[j]):
+            if math.isfinite(side):
+                r = np.zeros(nh + 2 * m)
+                r[nh + j], r[nh + m + j] = side, -1.0
+                rows.append(r)
+                rhs.append(0.0)
+        abnd.append((0 if math.isinf(lo[j]) else None, 0 if math.isinf(hi[j]) else None))
+        zbnd.append((0, 0) if math.isinf(lo[j]) and math.isinf(hi[j]) else (None, None))
+    eq = np.concatenate([np.ones(nh), np.zeros(2 * m)])[None, :]
+    sol = linprog(
+        obj,
+        A_ub=np.array(rows),
+        b_ub=rhs,
+        A_eq=eq,
+        b_eq=[1.0],
+        bounds=bnd + abnd + zbnd,
+        method="highs",
+    )
+    if sol.status != 0 or not sol.fun < 0:
+        return False
+    # the exact check, on the data as given
+    y = [F(float(max(v, 0.0) / ni)) for v, ni in zip(sol.x[:nh], n, strict=True)]
+    ap = [F(float(v)) for v in sol.x[nh : nh + m]]
+    T = F(tau)
+    A = [[F(float(v)) for v in case.A[i]] for i in hard]
+    c = [F(float(case.c[i])) for i in hard]
+    total = sum(yi * ci - T * yi * abs(ci) for yi, ci in zip(y, c, strict=True))
+    for j in range(m):
+        a = sum(y[i] * A[i][j] for i in range(nh))
+        if abs(ap[j] - a) > T * sum(y[i] * abs(A[i][j]) for i in range(nh)):
+            return False
+        if ap[j] == 0:
+            continue
+        side = hi[j] if ap[j] > 0 else lo[j]
+        if not math.isfinite(side):
+            return False
+        total += ap[j] * F(float(side))
+    return total < 0
+
+
 def problems(case: Case, res, ref: Reference | None = None) -> list[str]:
     """What is wrong with ``res`` (a FilterResult) for ``case``; [] when it is right.
 
     The rules: every ``u`` is finite and within the bounds; NOMINAL is ``u == k`` exactly at a
     ``k`` that satisfies every row; NOMINAL/FILTERED/RELAXED inputs satisfy every hard row in its
     own units (soft rows up to their reported slack) and equal the exact optimum to 1e-6 (plus
-    8 ulps of |k|, see U_RTOL); a feasible QP is never INFEASIBLE or FAILED; an INFEASIBLE
+    8 ulps of |k|, see U_RTOL) or are backward optimal (:func:`backward_optimal`: the float
+    data do not fix the optimum); a feasible QP is never INFEASIBLE or FAILED; an INFEASIBLE
     answer is least-violating and says why.
     """
     ref = reference(case) if ref is None else ref
@@ -614,7 +706,9 @@ def problems(case: Case, res, ref: Reference | None = None) -> list[str]:
             relaxed = bool(np.any(ref.sigma > 1e-9 * s_scale))
             if relaxed and st is not Status.RELAXED:
                 out.append(f"{tag}: the exact answer uses slack {ref.sigma.tolist()}")
-    if ref.feasible and st in (Status.INFEASIBLE, Status.FAILED):
+    if ref.feasible and (
+        st is Status.FAILED or (st is Status.INFEASIBLE and not backward_infeasible(case))
+    ):
         out.append(f"{tag}: the QP is feasible (exact u* = {ref.u.tolist()})")  # type: ignore[union-attr]
     if st in (Status.INFEASIBLE, Status.FAILED) and getattr(res, "message", None) == "":
         out.append(f"{tag}: no reason given for {st}")

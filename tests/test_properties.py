@@ -11,8 +11,10 @@ mixed hard and soft rows. Every solver of ``cbfkit.solvers()`` that applies to t
 
 Asserted for every answer (``qp_cases.problems``): no unsafe ``u`` with status NOMINAL, FILTERED
 or RELAXED (each row judged in its own units), no INFEASIBLE or FAILED on a feasible QP, the
-exact optimum to 1e-6 (relative to ``max(1, |u*|)``) and the exact slack, a finite input within
-the bounds always, and the least-violating input when INFEASIBLE.
+exact optimum to 1e-6 (relative to ``max(1, |u*|)``; where the float data do not fix the
+optimum, the exact optimum of the data perturbed by 16 ulps, ``qp_cases.backward_optimal``)
+and the exact slack, a finite input within the bounds always, and the least-violating input
+when INFEASIBLE.
 
 Budget: the default profile ``ci`` runs a fixed number of examples, derandomized (the same
 examples on every run, so CI is reproducible), without deadlines and without shrinking (it stops
@@ -41,6 +43,7 @@ from qp_cases import (
     OK,
     Case,
     alarm,
+    backward_infeasible,
     backward_optimal,
     make_case,
     problems,
@@ -531,6 +534,25 @@ def test_regression_cases_on_every_solver(name):
 
 #: name -> a feasible case the long profile found wrong, with its exact answer (u*, slack*)
 FEASIBLE_REGRESSIONS = {
+    # long profile, daqp (auto): two copies of -3000 u1 + 3000 u2 + 1000 >= 0 on their own
+    # slacks (prices 1e4 and 0.5), k = (5e7, -1e8) with weights 1e-6 / 1e6: u* = (-0.5, -1) at
+    # the lower bounds (the 3e7 price of u1 in slack beats its pull of 100), each slack 500.
+    # DAQP's answer was off; the exact iteration, started with one slack at 0 where 500 was
+    # needed, cycled between the duplicate rows: FAILED on a filter's first solve. Starts now
+    # have every slack raised to what its row needs
+    "duplicate-soft-rows-start-with-a-slack-short": (
+        make_case(
+            [[-3000.0, 3000.0], [-3000.0, 3000.0], [0.0, 0.0]],
+            [1000.0, 1000.0, 1.0],
+            [5e7, -1e8],
+            P=np.diag([1e-6, 1e6]),
+            lo=[-0.5, -1.0],
+            hi=[0.5, 1.0],
+            rho=[1e4, 0.5, INF],
+        ),
+        [-0.5, -1.0],
+        [500.0, 500.0, 0.0],
+    ),
     # row -3u - 3 + s >= 0, u in [-0.5, 0.5] pulled to -0.5 by k = -3e10: s* = 1.5. Clarabel's
     # s = 164.6 passed the degenerate-point check, whose tolerance followed the 6e16 pull on u
     "slack-cost-under-3e10-nominal": (
@@ -742,3 +764,43 @@ def test_backward_optimal_is_strict_where_the_data_fix_the_optimum():
     assert backward_optimal(case, u)
     for d in ([1e-9, -1e-9], [1e-9, 1e-9], [-1e-9, 0.0]):
         assert not backward_optimal(case, u + np.array(d))
+
+
+#: name -> a QP feasible in exact arithmetic only through a tilt of one ulp (a row within an ulp
+#: of a multiple of another: its only points are 1e13 away, where the rows hold by 1e-16 of
+#: their terms); perturbed by 16 ulps it has no point, so INFEASIBLE is a right answer too
+ULP_FEASIBLE = {
+    # long profile: rows 1 and 4 give -3 s + 0.3 u3 = 3 (s = u1 + u2); row 3 is 0.1 x row 1
+    # but for its coefficients' last bit, less 3e-4: on row 1's plane it needs a tilt of 1e-17
+    # times u to carry 3e-4
+    "row-an-ulp-from-a-tenth-of-another": make_case(
+        [[-3.0, -3.0, 0.3], [-3.0, -3.0, -3.0], [-0.30000000000000004] * 2 + [0.03], [3, 3, -0.3]],
+        [-3.0, -3.0, -0.30030000000000007, 3.0],
+        [-3.0, -3.0, -3.0],
+    ),
+    # long profile, batch: rows 0, 2 and 3 give -1.5 u1 + 0.3 u2 = 3; row 1 is 10 x row 0 (3 is
+    # not 10 x 0.3 in binary) less 0.03
+    "row-an-ulp-from-ten-times-another": make_case(
+        [[-1.5, 0.3], [-15.0, 3.0], [-1.5, 0.3], [1.5, -0.3]], [-3.0, -30.03, -3.0, 3.0], [-3, -3]
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(ULP_FEASIBLE))
+def test_qp_feasible_only_through_an_ulp_may_be_infeasible(name):
+    """The exact reference finds the far point; the criterion accepts INFEASIBLE because the
+    data perturbed by 16 ulps have none (and every solver's answer passes problems()), while a
+    well-posed feasible QP, a slab 1e-9 wide, is never accepted as infeasible."""
+    case = ULP_FEASIBLE[name]
+    ref = reference(case)
+    assert ref.feasible and float(np.abs(ref.u).max()) > 1e12
+    assert backward_infeasible(case)
+    assert not backward_infeasible(make_case([[1.0, 1.0], [-1.0, -1.0]], [-1.0, 1 + 1e-9], [0, 0]))
+    found: list[str] = []
+    for solver in SOLVERS:
+        if case.applies(solver):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
+                res = case.build(solver).solve(case.state())
+            found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+    assert not found, "\n".join(found)

@@ -168,6 +168,9 @@ class KKT:
             for j in range(na)
             if weight[j] == 0.0 and np.isfinite(lower[j])
         ]
+        # of those, the columns that only ever relax their rows (an l1 slack): raised to what
+        # their rows need, any start meets them
+        self._relaxing = [(j, rows) for j, rows in self._linear if np.all(E[list(rows), j - m] > 0)]
         self._dims = np.array([m, self.nr, na], dtype=np.int64)
         self._kc = kernels.pack(
             kernels.KKT_CONST,
@@ -218,7 +221,7 @@ class KKT:
         M, f, lo, hi = self.M, self.f, self.lo, self.hi
         M[:, :m] = A
         f[:m] = -self.P2 @ k
-        v = np.minimum(np.maximum(v0, lo), hi)
+        v = self._lift(np.minimum(np.maximum(v0, lo), hi), c)
         W, Bl, Bu, feasible = self._working_set(v, c)
         v_in = v.copy()
         # feasible: the iteration is a primal active-set method (every step stays feasible,
@@ -375,6 +378,19 @@ class KKT:
                 return self._candidate(v_in, c)  # complementarity fails: the solve was not exact
             return Certified(v, self._encode(act, Bl, Bu), it)
         return self._candidate(v_in, c)
+
+    def _lift(self, v: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """``v`` with each relaxing column (an l1 slack) raised to the least value that meets
+        its rows: a start whose soft rows are violated (a slack at 0 where 500 is needed) made
+        feasible in them, so the search for a feasible point never has to release a slack's
+        bound (with duplicate rows on other slacks it cycled between them)."""
+        for j, rows in self._relaxing:
+            idx = list(rows)
+            r = self.M[idx] @ v + c[idx]
+            need = float(np.max(-r / self.M[idx, j]))
+            if need > 0.0:
+                v[j] += need
+        return v
 
     def _working_set(
         self, v: np.ndarray, c: np.ndarray
