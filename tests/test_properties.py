@@ -347,8 +347,21 @@ def _least_squares_at_u2_bound() -> float:
 #: d/du1 [(u1 + 3)^2 + 1e-6 (-29/3 - u1 + 2)^2] = 0
 _U9 = (-3.0 - 23e-6 / 3) / (1 + 1e-6)
 
+#: the least-violating s = u1 + u2 + u3 of s <= -1.001 and s >= -1 (violations split evenly),
+#: reached from k = (-3e10, -3e10, -2e10) along (1, 1, 1)
+_T10 = (-1.0005 + 8e10) / 3
+
 #: name -> (case, the hand-derived least violation, the least-violating input or None)
 REGRESSIONS = {
+    # long profile: s <= -1.001 and s >= -1 under a nominal whose s is -8e10. At the QP's
+    # preferred point (|u| ~ 7e9) the 0.003 contradiction is 5e-14 of the rows' terms and 30
+    # times their rounding, which the former 450-ulp threshold (1e-13) read as rounding:
+    # FILTERED on every backend. Two violations of 0.0015 over ||A_i|| = 3 sqrt(3)
+    "contradiction-of-5e-14-of-the-terms-under-8e10": (
+        make_case([[-3.0] * 3, [-3.0] * 3, [3.0] * 3], [-3.0, -3.003, 3.0], [-3e10, -3e10, -2e10]),
+        2 * (0.0015 / (3 * math.sqrt(3))) ** 2,
+        [-3e10 + _T10, -3e10 + _T10, -2e10 + _T10],
+    ),
     # long profile: the least-violating point violates row 1 by only 8.4e-13 (its metric norm
     # is 3.4e-3), yet its multiplier is a third of the certificate; the rounding of that
     # violation left u3's combination at -2.7e-12, read as nonzero, and the projection that
@@ -534,6 +547,23 @@ def test_regression_cases_on_every_solver(name):
 
 #: name -> a feasible case the long profile found wrong, with its exact answer (u*, slack*)
 FEASIBLE_REGRESSIONS = {
+    # long profile (osqp, piqp, proxqp at their iteration limits): the soft row 1e7 u1 - 3e7 u2
+    # >= 3e7 (price 3) and its hard opposite hold u1 = 3 + 3 u2; with u1 + u2 <= -1, u2 <= -1,
+    # and the 1e6-weighted pull of u2 toward -0.5 puts it there: u* = (0, -1), no slack
+    # (leaving the line costs 9e7 per unit of u2 in slack). The exact iteration dropped the
+    # soft row as dependent on its twin, left its slack undetermined (a singular solve), and
+    # its NNLS at the vertex kept 1e-9 of the residual: FAILED
+    "soft-row-beside-its-hard-opposite": (
+        make_case(
+            [[1e7, -3e7], [-3.0, -3.0], [-1e7, 3e7]],
+            [-3e7, -3.0, 3e7],
+            [-3.0, -0.5],
+            P=np.diag([1e-6, 1e6]),
+            rho=[3.0, INF, INF],
+        ),
+        [0.0, -1.0],
+        [0.0, 0.0, 0.0],
+    ),
     # long profile, daqp (auto): two copies of -3000 u1 + 3000 u2 + 1000 >= 0 on their own
     # slacks (prices 1e4 and 0.5), k = (5e7, -1e8) with weights 1e-6 / 1e6: u* = (-0.5, -1) at
     # the lower bounds (the 3e7 price of u1 in slack beats its pull of 100), each slack 500.

@@ -454,9 +454,11 @@ def _sources() -> list[str]:
     from .. import tape
     from ..qp import kernels as k
     from ..qp import least_violation as lv
+    from ..qp import verify
     from ..qp.backends import goldfarb_idnani as gi
 
-    return [__file__, tape.__file__, k.__file__, lv.__file__, gi.__file__]
+    # verify: solve_step reads its ROUND_RTOL, which numba freezes into the compiled code
+    return [__file__, tape.__file__, k.__file__, lv.__file__, gi.__file__, verify.__file__]
 
 
 _jitcache.guard([prestep, solve_step], _sources())

@@ -83,9 +83,11 @@ STAT_RTOL = 2e-15
 #: A backend answer's row is read as active within this fraction of the row's terms.
 ACTIVE_RTOL = 1e-6
 #: A row below zero by more than this fraction of its terms is violated beyond the rounding of
-#: an exact solve (about 450 ulps): a verified answer with such a row is only feasible to
-#: FEAS_RTOL, and the pipeline asks the least-violation phase whether the rows contradict.
-ROUND_RTOL = 1e-13
+#: an exact solve (32 ulps): a verified answer with such a row is only feasible to FEAS_RTOL,
+#: and the pipeline asks the least-violation phase whether the rows contradict. (At 450 ulps,
+#: rows s <= -1.001 and s >= -1 under a nominal of 8e10 came back FILTERED on every backend:
+#: at u ~ 7e9 the 0.003 contradiction is 5e-14 of the terms, and 30 times their rounding.)
+ROUND_RTOL = 32 * 2.220446049250313e-16
 
 
 def row_scale(M: np.ndarray, c: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -239,15 +241,12 @@ class KKT:
         for it in range(self.maxit):
             # a zero-weight column none of whose rows is in the working set is pinned at its
             # lower bound for this solve only: once one of its rows enters, the row sets it
-            pins = [
-                j
-                for j, rows in self._linear
-                if j not in Bl and j not in Bu and not any(i in W for i in rows)
-            ]
+            pins = [j for j in self.pinned(W) if j not in Bl and j not in Bu]
             sol = self._solve_eq(c, W, Bl + pins, Bu, v, lead)
             if sol is None:
                 return self._candidate(v_in, c)
             v_eq, lam, g, imp = sol
+            pins += [j for j in self.pinned(imp) if j not in Bl and j not in Bu and j not in pins]
             lead = -1
             if feasible:
                 # a primal active-set step: move toward v_eq as far as feasibility allows
@@ -391,6 +390,34 @@ class KKT:
             if need > 0.0:
                 v[j] += need
         return v
+
+    def _imposed(
+        self, c: np.ndarray, Wa: np.ndarray, F: np.ndarray, vref: np.ndarray, lead: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rows of ``Wa`` an equality solve on the free columns ``F`` imposes (indices into
+        ``Wa``), their whitened coefficients on ``F`` normalised, and the norms: rows that some
+        free column moves, ``lead`` first, then the most violated at ``vref``, each kept only
+        if independent of those before it."""
+        M, S = self.M, self.S
+        nf = F.size
+        MF = M[np.ix_(Wa, F)] * S[F] if Wa.size else np.zeros((0, nf))
+        nrm = np.abs(MF).max(axis=1) if Wa.size else np.zeros(0)
+        keep = np.flatnonzero(nrm > 0.0)  # a row no free variable moves: not imposed
+        if keep.size > 1:
+            dist = (c[Wa[keep]] + M[Wa[keep]] @ vref) / nrm[keep]
+            keep = keep[np.lexsort((dist, Wa[keep] != lead))]
+        MF, nrm = MF[keep], nrm[keep]
+        MF /= nrm[:, None]
+        if keep.size > 1:
+            ind = _independent(MF)
+            if ind.size < keep.size:
+                keep, MF, nrm = keep[ind], MF[ind], nrm[ind]
+        return keep, MF, nrm
+
+    def pinned(self, rows: set[int] | list[int]) -> list[int]:
+        """The zero-weight columns (l1 slacks) none of whose rows is among ``rows``: they sit at
+        their lower bound (the KKT system does not determine them)."""
+        return [j for j, rs in self._linear if not any(i in rows for i in rs)]
 
     def _working_set(
         self, v: np.ndarray, c: np.ndarray
@@ -586,8 +613,29 @@ class KKT:
             lam, _res = nnls(Jn, gs)
         except (RuntimeError, ValueError):
             return np.inf
-        rho = Jn @ lam - gs
-        return float(np.max(np.abs(rho) / np.maximum(own + np.abs(Jn) @ lam, 1e-300)))
+
+        def ratio(lam: np.ndarray) -> float:
+            rho = Jn @ lam - gs
+            return float(np.max(np.abs(rho) / np.maximum(own + np.abs(Jn) @ lam, 1e-300)))
+
+        # refined on its support (iterative refinement): NNLS keeps only about eps * cond of
+        # the residual, and two nearly opposite rows (an l1 slack's row beside its hard twin)
+        # make cond 1e10
+        best = ratio(lam)
+        S = np.flatnonzero(lam > 0.0)
+        for _ in range(2):
+            if best <= STAT_RTOL or not S.size:
+                break
+            d, *_ = np.linalg.lstsq(Jn[:, S], gs - Jn @ lam, rcond=None)
+            trial = lam.copy()
+            trial[S] += d
+            if np.any(trial[S] < 0.0):
+                break
+            r = ratio(trial)
+            if not r < best:
+                break
+            lam, best = trial, r
+        return best
 
     def _solve_eq(
         self,
@@ -618,32 +666,32 @@ class KKT:
             fixed[Bu] = True
         if not np.all(np.isfinite(v[fixed])):
             return None
-        F = np.flatnonzero(~fixed)
-        nf = F.size
         Wa = np.array(W, dtype=np.intp)
         lam = np.zeros(len(W))
         imposed: set[int] = set()
-        if nf:
+        for _pin in range(nv + 1):  # each pass fixes a column more, or ends
+            F = np.flatnonzero(~fixed)
+            nf = F.size
+            if not nf:
+                break
             # centre on the current iterate ``at`` (its free entries): the equalities'
             # right-hand side is then the iterate's residual, and no digit of the answer is
             # lost to the size of the correction or of the nominal
             vref = v.copy()
             vref[F] = np.minimum(np.maximum(at[F], self.lo[F]), self.hi[F])
-            MF = M[np.ix_(Wa, F)] * S[F] if W else np.zeros((0, nf))
-            nrm = np.abs(MF).max(axis=1) if W else np.zeros(0)
-            keep = np.flatnonzero(nrm > 0.0)  # a row no free variable moves: not imposed
-            if keep.size > 1:
-                dist = (c[Wa[keep]] + M[Wa[keep]] @ vref) / nrm[keep]
-                keep = keep[np.lexsort((dist, Wa[keep] != lead))]
-            MF, nrm = MF[keep], nrm[keep]
-            MF /= nrm[:, None]
-            if keep.size > 1:
-                ind = _independent(MF)
-                if ind.size < keep.size:
-                    keep, MF, nrm = keep[ind], MF[ind], nrm[ind]
-            R = 1.0 / nrm
+            keep, MF, nrm = self._imposed(c, Wa, F, vref, lead)
             rows = Wa[keep] if W else Wa
             imposed = set(rows.tolist())
+            # a zero-weight column that no imposed row moves (its row was dropped as dependent
+            # on another) is pinned at its lower bound, as the caller pins one outside W
+            # (:meth:`pinned`), else the system is singular
+            extra = [j for j in self.pinned(imposed) if not fixed[j]]
+            if not extra:
+                break
+            v[extra] = self.lo[extra]
+            fixed[extra] = True
+        if nf:
+            R = 1.0 / nrm
             nw = rows.size
             SF = S[F]
             Qs = SF[:, None] * Q[np.ix_(F, F)] * SF[None, :]
