@@ -351,8 +351,41 @@ _U9 = (-3.0 - 23e-6 / 3) / (1 + 1e-6)
 #: reached from k = (-3e10, -3e10, -2e10) along (1, 1, 1)
 _T10 = (-1.0005 + 8e10) / 3
 
+_A11 = 3.0000000000000004e-05
+_G11 = 1 - 2.9999957573593134e-05 / _A11  # s >= -1 + _G11 beside s = -1
+_U12 = (-5e-06 / _A11, -4.99997e-06 / _A11)  # u <= _U12[0] (twice, one in units of 3) and >=
+
 #: name -> (case, the hand-derived least violation, the least-violating input or None)
 REGRESSIONS = {
+    # long profile (clarabel, piqp, quadprog): s = u1 + u2 = -1 from two opposite rows of
+    # 3e-5, and s >= -1 + 1.4e-6. The interior-point phase 1 left the two violations unequal by
+    # 3e-6 of themselves: their combination (1e-12) against the bounds +-0.5 spoiled the
+    # certificate, and no projection was tried on bounded columns: FAILED. Least at s + 1 = g / 2
+    # (normalised by ||A_i|| = 3e-5 sqrt 2): 2 (g / 2)^2 / 2
+    "marginal-contradiction-along-a-null-direction": (
+        make_case(
+            [[-_A11, -_A11], [_A11, _A11], [-_A11, -_A11], [_A11, _A11]],
+            [-_A11, _A11, 0.49997, 2.9999957573593134e-05],
+            [-3.0, -3.0],
+            lo=[-0.5, -0.5],
+            hi=[0.5, 0.5],
+        ),
+        _G11**2 / 4,
+        None,
+    ),
+    # long profile, batch, proxqp: u <= -1/6 (rows in units of 3e-5 and of 3) and u >= -1/6 +
+    # 1e-6: FAILED. Least at u - u_0 = g / 3: 2 (g / 3)^2 + (2 g / 3)^2
+    "marginal-contradiction-of-1e-6-one-input": (
+        make_case(
+            [[-_A11], [-_A11], [-3.0], [_A11]],
+            [-5e-06, 0.299995, -0.5, 4.99997e-06],
+            [-3.0],
+            lo=[-0.5],
+            hi=[0.5],
+        ),
+        2 * (_U12[0] - _U12[1]) ** 2 / 3,
+        None,
+    ),
     # long profile: s <= -1.001 and s >= -1 under a nominal whose s is -8e10. At the QP's
     # preferred point (|u| ~ 7e9) the 0.003 contradiction is 5e-14 of the rows' terms and 30
     # times their rounding, which the former 450-ulp threshold (1e-13) read as rounding:

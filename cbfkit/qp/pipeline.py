@@ -380,18 +380,24 @@ class QPSolver:
             | ((a < 0.0) & ~np.isfinite(K.lo))
             | ((a != 0.0) & (np.abs(a) <= 1e-6 * size + moved))
         )
-        if not Z.size:
-            return plain
-        N = (M[S][:, Z] / n[S, None]).T  # (|Z|, |S|): combinations of the normalised rows
-        w = y[S] * n[S]
-        for _ in range(2):  # the second pass removes what rounding left of the first
-            x, *_ = np.linalg.lstsq(N, N @ w, rcond=None)  # the part of w moving columns Z
-            w = w - x
-        # any y >= 0 is a candidate (the margin decides): a rounding-sized negative left by
-        # the projection (a violated void row beside a met row) is taken as zero
-        yp = np.zeros_like(y)
-        yp[S] = np.maximum(w, 0.0) / n[S]
-        return max(plain, farkas_margin(M, c, K.lo, K.hi, yp))
+        best = plain
+        # then, if that fails, every column's combination left at zero: a least-violating
+        # point known only to 3e-6 of its violations (an interior-point phase 1 on rows with a
+        # null direction) leaves a 1e-12 combination that a bound of 0.5 makes decisive
+        for second, cols in enumerate((Z, np.flatnonzero(a != 0.0))):
+            if not cols.size or (second and best > 0.0):
+                continue
+            N = (M[S][:, cols] / n[S, None]).T  # (|cols|, |S|): combinations of normalised rows
+            w = y[S] * n[S]
+            for _ in range(2):  # the second pass removes what rounding left of the first
+                x, *_ = np.linalg.lstsq(N, N @ w, rcond=None)  # the part of w moving cols
+                w = w - x
+            # any y >= 0 is a candidate (the margin decides): a rounding-sized negative left
+            # by the projection (a violated void row beside a met row) is taken as zero
+            yp = np.zeros_like(y)
+            yp[S] = np.maximum(w, 0.0) / n[S]
+            best = max(best, farkas_margin(M, c, K.lo, K.hi, yp))
+        return best
 
     def _lv_point(self, c: np.ndarray, v: np.ndarray) -> Certified:
         """``v`` as an INFEASIBLE answer: its violated and binding rows, its bounds."""
