@@ -631,10 +631,10 @@ class KKT:
             trial[S] += d
             if np.any(trial[S] < 0.0):
                 break
-            r = ratio(trial)
-            if not r < best:
+            got = ratio(trial)
+            if not got < best:
                 break
-            lam, best = trial, r
+            lam, best = trial, got
         return best
 
     def _solve_eq(
