@@ -701,7 +701,9 @@ def problems(case: Case, res, ref: Reference | None = None) -> list[str]:
         if case.rho is not None:
             s_err = np.abs(sigma - ref.sigma)
             s_scale = np.abs(case.c) + np.abs(case.A) @ np.abs(ref.u) + 1.0
-            if np.any(s_err > U_RTOL * s_scale):
+            # a slack follows its row at u: the nominal's own precision (data, above) in u
+            # moves it by |A_i| times that
+            if np.any(s_err > U_RTOL * s_scale + np.abs(case.A).sum(axis=1) * data):
                 out.append(f"{tag}: slack {sigma.tolist()}, exact {ref.sigma.tolist()}")
             relaxed = bool(np.any(ref.sigma > 1e-9 * s_scale))
             if relaxed and st is not Status.RELAXED:

@@ -580,6 +580,16 @@ def test_regression_cases_on_every_solver(name):
 
 #: name -> a feasible case the long profile found wrong, with its exact answer (u*, slack*)
 FEASIBLE_REGRESSIONS = {
+    # long profile: 2e7 u - 3e7 + s >= 0 (price 100) under k = -1e12 with weight 1e-3: the
+    # pull 2e-3 (u + 1e12) equals the price 100 * 2e7 at u* = 0 exactly, slack 3e7. The
+    # interval solver compared costs of 1e21 that differ by 2e-3 between u = 0 and the
+    # breakpoint 1.5, and returned 1.5 FILTERED; the closed form's slack, a difference of two
+    # 2e19 terms, came out 447 short of its row (UNSAFE)
+    "slack-price-balancing-a-1e12-pull": (
+        make_case([[2e7]], [-3e7], [-1e12], P=[[1e-3]], rho=[100.0]),
+        [0.0],
+        [3e7],
+    ),
     # long profile (osqp, piqp, proxqp at their iteration limits): the soft row 1e7 u1 - 3e7 u2
     # >= 3e7 (price 3) and its hard opposite hold u1 = 3 + 3 u2; with u1 + u2 <= -1, u2 <= -1,
     # and the 1e6-weighted pull of u2 toward -0.5 puts it there: u* = (0, -1), no slack

@@ -251,7 +251,13 @@ def interval_slack(
     for left, right in _segments(brk, lo if lo > -INF else -big, hi if hi < INF else big):
         mid = 0.5 * (left + right)
         pull = sum(ri * ai for ai, ci, ri in soft if ai * mid + ci < 0.0)
-        cands.append(min(max(k + pull / (2.0 * p), left), right))
+        s = k + pull / (2.0 * p)
+        if left < s < right:
+            # a stationary point inside its segment is the minimiser (the cost is convex),
+            # whatever the costs say: from k = -1e12 the costs (1e21) of u = 0 and of the
+            # breakpoint 1.5 differ by 2e-3, below their rounding
+            return s
+        cands.append(min(max(s, left), right))
     return _best_of(cands, cost, lo, hi)
 
 
@@ -293,4 +299,7 @@ def closed_form(
             u = u + (r2 / apa) * pa
         return u, 0.0
     u = k + (rho / 2.0) * pa
-    return u, r - rho * apa / 2.0
+    # the slack the row needs at this u (r - rho apa / 2 in exact arithmetic): from a huge
+    # nominal that difference of two 2e19 terms kept 4e3 of rounding, and the row at u came
+    # out short of its slack by 447 (1.5e-5 of its terms)
+    return u, max(0.0, -(float(a @ u) + c))
