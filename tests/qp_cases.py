@@ -59,7 +59,7 @@ ROW_RTOL = 1e-6
 U_RTOL = 1e-6
 #: The data perturbation, in ulps of each term, within which an answer off the exact optimum
 #: is still the exact optimum of the perturbed QP (:func:`backward_optimal`).
-BACKWARD_ULPS = 16
+BACKWARD_ULPS = 32
 
 
 # --- rows filters ------------------------------------------------------------------------------

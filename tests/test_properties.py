@@ -12,7 +12,7 @@ mixed hard and soft rows. Every solver of ``cbfkit.solvers()`` that applies to t
 Asserted for every answer (``qp_cases.problems``): no unsafe ``u`` with status NOMINAL, FILTERED
 or RELAXED (each row judged in its own units), no INFEASIBLE or FAILED on a feasible QP, the
 exact optimum to 1e-6 (relative to ``max(1, |u*|)``; where the float data do not fix the
-optimum, the exact optimum of the data perturbed by 16 ulps, ``qp_cases.backward_optimal``)
+optimum, the exact optimum of the data perturbed by 32 ulps, ``qp_cases.backward_optimal``)
 and the exact slack, a finite input within the bounds always, and the least-violating input
 when INFEASIBLE.
 
@@ -805,7 +805,7 @@ ILL_POSED = {
 def test_answers_the_data_do_not_fix_are_backward_optimal(name):
     """Each case: the hand answer is backward optimal and so is every solver's (problems()
     accepts it), while the criterion still refuses a scaled answer, the nominal, and a step
-    along the least-fixed direction beyond what 16 ulps of the data allow."""
+    along the least-fixed direction beyond what 32 ulps of the data allow."""
     case, u_hand, d, (inside, outside) = ILL_POSED[name]
     ref = reference(case)
     assert ref.feasible
@@ -841,7 +841,7 @@ def test_backward_optimal_is_strict_where_the_data_fix_the_optimum():
 
 #: name -> a QP feasible in exact arithmetic only through a tilt of one ulp (a row within an ulp
 #: of a multiple of another: its only points are 1e13 away, where the rows hold by 1e-16 of
-#: their terms); perturbed by 16 ulps it has no point, so INFEASIBLE is a right answer too
+#: their terms); perturbed by 32 ulps it has no point, so INFEASIBLE is a right answer too
 ULP_FEASIBLE = {
     # long profile: rows 1 and 4 give -3 s + 0.3 u3 = 3 (s = u1 + u2); row 3 is 0.1 x row 1
     # but for its coefficients' last bit, less 3e-4: on row 1's plane it needs a tilt of 1e-17
@@ -862,7 +862,7 @@ ULP_FEASIBLE = {
 @pytest.mark.parametrize("name", sorted(ULP_FEASIBLE))
 def test_qp_feasible_only_through_an_ulp_may_be_infeasible(name):
     """The exact reference finds the far point; the criterion accepts INFEASIBLE because the
-    data perturbed by 16 ulps have none (and every solver's answer passes problems()), while a
+    data perturbed by 32 ulps have none (and every solver's answer passes problems()), while a
     well-posed feasible QP, a slab 1e-9 wide, is never accepted as infeasible."""
     case = ULP_FEASIBLE[name]
     ref = reference(case)
