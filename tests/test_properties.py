@@ -246,6 +246,18 @@ def _as_call(case: Case, res, u: np.ndarray):
     return res._replace(u=u, slack=sigma, status=status)
 
 
+def _fresh_problems(case: Case, ref) -> list[str]:
+    """``problems`` of every applicable solver's answer from a newly built filter."""
+    found: list[str] = []
+    for solver in SOLVERS:
+        if case.applies(solver):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
+                res = case.build(solver).solve(case.state())
+            found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+    return found
+
+
 @_settings(0)
 @given(case=cases(slack=False))
 def test_every_solver_hard_qp_matches_exact_reference(case):
@@ -708,13 +720,7 @@ def test_feasible_regression_cases_on_every_solver(name):
     assert ref.feasible
     np.testing.assert_allclose(ref.u, u_star, rtol=1e-12)
     np.testing.assert_allclose(ref.sigma, s_star, rtol=1e-12)
-    found: list[str] = []
-    for solver in SOLVERS:
-        if case.applies(solver):
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
-                res = case.build(solver).solve(case.state())
-            found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+    found = _fresh_problems(case, ref)
     assert not found, "\n".join(found)
 
 
@@ -749,13 +755,7 @@ def test_free_input_beside_a_heavy_one_is_exact():
     )
     ref = reference(case)
     np.testing.assert_allclose(ref.u, [-3.0, 3.125, -4.125], rtol=1e-12)
-    found: list[str] = []
-    for solver in SOLVERS:
-        if case.applies(solver):
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
-                res = case.build(solver).solve(case.state())
-            found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+    found = _fresh_problems(case, ref)
     assert not found, "\n".join(found)
 
 
@@ -819,13 +819,7 @@ def test_answers_the_data_do_not_fix_are_backward_optimal(name):
     assert not backward_optimal(case, u_hand + outside * d, sigma)
     assert not backward_optimal(case, 1.5 * u_hand, sigma)
     assert not backward_optimal(case, case.k, sigma)
-    found: list[str] = []
-    for solver in SOLVERS:
-        if case.applies(solver):
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
-                res = case.build(solver).solve(case.state())
-            found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+    found = _fresh_problems(case, ref)
     assert not found, "\n".join(found)
 
 
@@ -869,11 +863,5 @@ def test_qp_feasible_only_through_an_ulp_may_be_infeasible(name):
     assert ref.feasible and float(np.abs(ref.u).max()) > 1e12
     assert backward_infeasible(case)
     assert not backward_infeasible(make_case([[1.0, 1.0], [-1.0, -1.0]], [-1.0, 1 + 1e-9], [0, 0]))
-    found: list[str] = []
-    for solver in SOLVERS:
-        if case.applies(solver):
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", cbfkit.CBFKitWarning)
-                res = case.build(solver).solve(case.state())
-            found += [f"{solver}: {p}" for p in problems(case, res, ref)]
+    found = _fresh_problems(case, ref)
     assert not found, "\n".join(found)
