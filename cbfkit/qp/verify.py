@@ -254,25 +254,27 @@ class KKT:
                 Mp = M @ p
                 r = M @ v + c
                 alpha, block = 1.0, None
-                # a row the step moves only by rounding (a duplicate of an imposed row) does
-                # not block it: at its boundary it would block every step at alpha = 0
-                for i in np.flatnonzero(Mp < -1e-12 * (np.abs(M) @ np.abs(p))):
-                    if i in imp:  # a row of W dropped as dependent is not held: it may block
-                        continue
-                    a_i = max(r[i], 0.0) / -Mp[i]
-                    if a_i < alpha:
-                        alpha, block = a_i, ("row", int(i))
-                for j in np.flatnonzero(p != 0.0):
-                    if j in Bl or j in Bu:
-                        continue
-                    if p[j] < 0.0 and np.isfinite(lo[j]):
-                        a_j = max(v[j] - lo[j], 0.0) / -p[j]
-                        if a_j < alpha:
-                            alpha, block = a_j, ("lo", int(j))
-                    elif p[j] > 0.0 and np.isfinite(hi[j]):
-                        a_j = max(hi[j] - v[j], 0.0) / p[j]
-                        if a_j < alpha:
-                            alpha, block = a_j, ("hi", int(j))
+                # a step length that overflows to inf never blocks: the warning is noise
+                with np.errstate(over="ignore"):
+                    # a row the step moves only by rounding (a duplicate of an imposed row) does
+                    # not block it: at its boundary it would block every step at alpha = 0
+                    for i in np.flatnonzero(Mp < -1e-12 * (np.abs(M) @ np.abs(p))):
+                        if i in imp:  # a row of W dropped as dependent is not held: it may block
+                            continue
+                        a_i = max(r[i], 0.0) / -Mp[i]
+                        if a_i < alpha:
+                            alpha, block = a_i, ("row", int(i))
+                    for j in np.flatnonzero(p != 0.0):
+                        if j in Bl or j in Bu:
+                            continue
+                        if p[j] < 0.0 and np.isfinite(lo[j]):
+                            a_j = max(v[j] - lo[j], 0.0) / -p[j]
+                            if a_j < alpha:
+                                alpha, block = a_j, ("lo", int(j))
+                        elif p[j] > 0.0 and np.isfinite(hi[j]):
+                            a_j = max(hi[j] - v[j], 0.0) / p[j]
+                            if a_j < alpha:
+                                alpha, block = a_j, ("hi", int(j))
                 if block is not None:
                     v = v + alpha * p
                     kind, idx = block
