@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
+from fractions import Fraction
 from typing import NamedTuple
 
 import numpy as np
@@ -766,6 +767,10 @@ _A3 = np.array([-3.0, -3.0, 0.3])
 #: row 1 held with equality (rows 1 and 3 are opposite): the projection of k onto its plane
 _U3 = _K3 - (_A3 @ _K3 - 3.0) / (_A3 @ _A3) * _A3
 _S2 = -29999.95757359313 / 3e4  # u1 + u2 on the hard row's boundary
+#: rows 0 and 1 held with equality: the projection of k = (0, -3000, -3000) onto
+#: u1 + 3 u2 + 3 u3 = -3 in the metric diag(100, 10, 10), in exact rationals then rounded
+_T4 = (-18000 + 3) / (Fraction(1, 100) + Fraction(9, 10) + Fraction(9, 10))
+_U4 = np.array([float(-Fraction(1, 100) * _T4)] + [float(-3000 - Fraction(3, 10) * _T4)] * 2)
 
 #: name -> (case, the answer by hand, a direction the data fix the answer least along,
 #: (a step along it that stays backward optimal, one that does not))
@@ -797,6 +802,22 @@ ILL_POSED = {
         np.array([_S2 / 2, _S2 / 2]),
         np.array([1.0, -1.0]),
         (1e-4, 1e-3),
+    ),
+    # long profile, batch, every backend: row 2 is 0.1 x row 1 but for the last bit of its
+    # coefficients (0.1 * 3 != 0.30000000000000004), which in exact arithmetic adds
+    # u2 + u3 >= -1 on the rows' plane: the exact optimum is (0, -0.5, -0.5), its multiplier
+    # 1e21; with row 2 exactly a tenth of row 1 it is the projection _U4, which every backend
+    # returns, its rows held to 24 ulps of their terms
+    "row-an-ulp-from-a-tenth-of-its-opposite": (
+        make_case(
+            [[-1, -3, -3], [1, 3, 3], [0.1] + [0.30000000000000004] * 2, [-1, -3, -3]],
+            [-3, 3, 0.30000000000000004, -3],
+            [0.0, -3000.0, -3000.0],
+            P=np.diag([100.0, 10.0, 10.0]),
+        ),
+        _U4,
+        np.array([0.0, 1.0, -1.0]),
+        (1e-11, 1e-9),
     ),
 }
 
