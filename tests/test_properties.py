@@ -368,6 +368,15 @@ _A11 = 3.0000000000000004e-05
 _G11 = 1 - 2.9999957573593134e-05 / _A11  # s >= -1 + _G11 beside s = -1
 _U12 = (-5e-06 / _A11, -4.99997e-06 / _A11)  # u <= _U12[0] (twice, one in units of 3) and >=
 
+#: a dense weight of the long profile, and rows 3 s + 3 <= 0 (three times) and 3 s + 3 - _G13
+#: >= 0 (s = u1 + u2): with t = 3 s + 3 the violations are t (x3) and _G13 - t, least at
+#: t = _G13 / 4, each over the rows' metric norm ||(3, 3) D^-1||
+_PD = np.array([[291.28834523157843, -42.30713187318659], [-42.30713187318659, 84.09756053995612]])
+_G13 = 3.0 - 2.999995757359313
+_S13 = -1.0 + _G13 / 12  # the least-violating s
+_W13 = np.linalg.solve(_PD, [1.0, 1.0])  # from k, the QP's preferred point on s moves along it
+_U13 = np.array([-3000.0, -3000.0]) + (_S13 + 6000.0) / _W13.sum() * _W13
+
 #: name -> (case, the hand-derived least violation, the least-violating input or None)
 REGRESSIONS = {
     # long profile (clarabel, piqp, quadprog): s = u1 + u2 = -1 from two opposite rows of
@@ -558,10 +567,25 @@ REGRESSIONS = {
             [[-3.0, -3.0]] * 3 + [[3.0, 3.0]],
             [-1.5, -3.0, -3.0, 1.5],
             [-3e8, -3e8],
-            P=[[291.28834523157843, -42.30713187318659], [-42.30713187318659, 84.09756053995612]],
+            P=_PD,
         ),
         1.5 / (9 / 291.28834523157843 + 9 / 84.09756053995612),
         None,
+    ),
+    # long profile, every backend: the contradiction 4.2e-6 of the rows is exact (A^T y = 0,
+    # margin 7e-7 of the certificate's terms), but from k = -3000 the verified optimum at
+    # u ~ (-1352, 1351), along the rows' null space, misses it by 5e-10 of its terms, within
+    # the 1e-9 of feasibility: FILTERED. Beside a certificate only an optimum whose rows hold
+    # to rounding is one now
+    "contradiction-of-4e-6-stretched-by-a-far-input": (
+        make_case(
+            [[-3.0, -3.0], [-3.0, -3.0], [3.0, 3.0], [-3.0, -3.0]],
+            [-3.0, -3.0, 3.0 - _G13, -3.0],
+            [-3000.0, -3000.0],
+            P=_PD,
+        ),
+        0.75 * _G13**2 / (9 / _PD[0, 0] + 9 / _PD[1, 1]),
+        _U13,
     ),
 }
 

@@ -274,10 +274,16 @@ class QPSolver:
             # no certificate of infeasibility beyond the phase-1 accuracy: is there a verified
             # optimum (from the least-violating point the QP prefers, from kb, or from the
             # exact least-violating point, which no backend's state decides)?
+            # Beside a certificate (margin > FEAS_RTOL) only an optimum whose rows hold to
+            # rounding is one: FEAS_RTOL of the terms at a far input is no test (s <= -1 and
+            # s >= -0.9999986 under a nominal of -3000: at u ~ (-1352, 1351), along the rows'
+            # null space, their exact contradiction of 4.2e-6 is 5e-10 of the terms)
             near = cert or loose
             for start in self._starts(near.v if near is not None else v1, c, exact):
                 opt = self.kkt.certify(k, A, c, start)
-                if opt is not None:
+                if opt is not None and (
+                    margin <= FEAS_RTOL or rows_hold(A, self._E, c, opt.v, ROUND_RTOL)
+                ):
                     return self._result(opt, Status.FILTERED, iters, t0)
         if margin > FEAS_RTOL:
             log.append(
