@@ -757,6 +757,18 @@ def test_closed_form_keeps_the_row_under_a_3e10_nominal():
     assert problems(case, res, reference(case)) == []
 
 
+def test_closed_form_meets_a_row_through_the_origin():
+    """Long profile: 500 u >= 0 from k = -3 (u* = 0, where the row's terms vanish): the
+    refined projection rounded to u = -5e-48, the row violated by all of its terms, FILTERED,
+    in solve and in solve_batch. Its last step is doubled when it rounds to the wrong side."""
+    case = make_case([[500.0]], [0.0], [-3.0], P=[[2.027830891932321]])
+    flt = case.filter("closed_form")
+    res = flt.solve(case.state())
+    assert problems(case, res, reference(case)) == []
+    U = flt.solve_batch(np.stack([case.state()] * 3))
+    assert np.all(U >= 0.0) and np.all(U <= 1e-40)
+
+
 @pytest.mark.parametrize("solver", ["interval", "auto"])
 def test_interval_least_violating_under_a_tiny_contradiction(solver):
     """Long profile: rows -3u - 1 >= 0 and 3u + 0.999997 >= 0 (a 3.3e-7 contradiction); an

@@ -297,6 +297,12 @@ def closed_form(
             if r2 == 0.0:
                 break
             u = u + (r2 / apa) * pa
+        # a step that rounds to the wrong side of the row once more is doubled: where the row's
+        # terms vanish at u* (c = 0, u* = 0) its rounding is all of its terms (500 u >= 0 from
+        # k = -3 came back u = -5e-48, the row violated by 100 % of them)
+        r2 = -(float(a @ u) + c)
+        if r2 > 0.0:
+            u = u + (2.0 * r2 / apa) * pa
         return u, 0.0
     u = k + (rho / 2.0) * pa
     # the slack the row needs at this u (r - rho apa / 2 in exact arithmetic): from a huge

@@ -207,5 +207,7 @@ class ClosedFormSolver(_Exact):
             for _ in range(2):  # the refinement of exact.closed_form, on the active rows
                 r2 = -(np.einsum("iN,iN->N", A, U) + C)
                 U += np.where(step > 0, r2 / apa, 0.0) * PA
+            r2 = -(np.einsum("iN,iN->N", A, U) + C)  # and its last step, doubled if needed
+            U += np.where((step > 0) & (r2 > 0), 2.0 * r2 / apa, 0.0) * PA
         feasible = (r <= 0) | (apa > 0)
         return U, feasible
