@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from conftest import qp_enumerate
@@ -358,14 +360,24 @@ def test_rows_nearly_parallel_in_the_metric_are_certified():
 
 def test_a_definite_qp_another_backend_cannot_certify_is_answered_by_the_exact_solver():
     """Long profile: on the weights 1e6 / 1e-6 / 1e-6 case DAQP claims infeasibility and its
-    chain certifies nothing (FAILED on a feasible QP). For a definite QP the last links include
-    cbfkit's exact dual active-set solver on the same canonical data, verified like any answer,
-    with the one-time warning that another solver answered."""
+    chain certified nothing (FAILED on a feasible QP). Its least-violation phase now answers it
+    (the exact iteration no longer stalls on a step of one ulp); with that link taken away, the
+    last links include cbfkit's exact dual active-set solver on the same canonical data,
+    verified like any answer, with the one-time warning that another solver answered."""
     from qp_cases import problems, reference
 
     case = _metric_parallel_case()
+    ref = reference(case)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", cbfkit.CBFKitWarning)
+        res = case.build("daqp").solve(case.state())
+    assert res.status is cbfkit.Status.FILTERED
+    assert problems(case, res, ref) == []
     flt = case.build("daqp")
-    with pytest.warns(cbfkit.CBFKitWarning, match=r"'daqp' gave no verified answer.*another"):
+    flt._solver._least_violation = lambda *args: None  # the chain finds nothing
+    with pytest.warns(
+        cbfkit.CBFKitWarning, match=r"'daqp' gave no verified answer.*answered by goldfarb_idnani"
+    ):
         res = flt.solve(case.state())
     assert res.status is cbfkit.Status.FILTERED
-    assert problems(case, res, reference(case)) == []
+    assert problems(case, res, ref) == []

@@ -615,8 +615,30 @@ def test_regression_cases_on_every_solver(name):
     assert not found, "\n".join(found)
 
 
+_P14 = np.array(
+    [[3.8256440232807556, -2.0364297467599357], [-2.0364297467599357, 1.094759033020891]]
+)
+
 #: name -> a feasible case the long profile found wrong, with its exact answer (u*, slack*)
 FEASIBLE_REGRESSIONS = {
+    # long profile, proxqp: twin soft rows 0.3 u1 - 1.5 u2 >= 1.5 (price 0.5) from k = (-5e9,
+    # -1e10), u >= -0.5: u2 at its bound, u1 from the weight's pull, the rows inactive. On the
+    # way the exact iteration met a step of one ulp of its iterate (3.5e8): the twin of the
+    # imposed row, at its boundary, blocked it at alpha = 0, and the twins swapped in the
+    # working set until the iteration limit: FAILED
+    "twin-soft-rows-and-a-step-of-one-ulp": (
+        make_case(
+            [[0.3, -1.5], [0.3, -1.5]],
+            [-1.5, -1.5],
+            [-5e9, -1e10],
+            P=_P14,
+            lo=[-0.5, -0.5],
+            hi=[INF, INF],
+            rho=[0.5, 0.5],
+        ),
+        [-5e9 - _P14[0, 1] / _P14[0, 0] * (-0.5 + 1e10), -0.5],
+        [0.0, 0.0],
+    ),
     # long profile: 2e7 u - 3e7 + s >= 0 (price 100) under k = -1e12 with weight 1e-3: the
     # pull 2e-3 (u + 1e12) equals the price 100 * 2e7 at u* = 0 exactly, slack 3e7. The
     # interval solver compared costs of 1e21 that differ by 2e-3 between u = 0 and the

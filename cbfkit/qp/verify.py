@@ -88,6 +88,7 @@ ACTIVE_RTOL = 1e-6
 #: rows s <= -1.001 and s >= -1 under a nominal of 8e10 came back FILTERED on every backend:
 #: at u ~ 7e9 the 0.003 contradiction is 5e-14 of the terms, and 30 times their rounding.)
 ROUND_RTOL = 32 * 2.220446049250313e-16
+_EPS = 2.220446049250313e-16
 
 
 def row_scale(M: np.ndarray, c: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -251,6 +252,11 @@ class KKT:
             if feasible:
                 # a primal active-set step: move toward v_eq as far as feasibility allows
                 p = v_eq - v
+                if np.all(np.abs(p) <= 4.0 * _EPS * np.abs(v)):
+                    # a step within the iterate's rounding is no step: a row it "moves" (the
+                    # duplicate of an imposed row, at its boundary) would block it at alpha = 0,
+                    # and the duplicates would swap in the working set without end
+                    v_eq, p = v.copy(), np.zeros_like(p)
                 Mp = M @ p
                 r = M @ v + c
                 alpha, block = 1.0, None
