@@ -587,6 +587,20 @@ REGRESSIONS = {
         0.75 * _G13**2 / (9 / _PD[0, 0] + 9 / _PD[1, 1]),
         _U13,
     ),
+    # long profile, batch, auto and goldfarb_idnani: the void row 0 >= 3 (violation 3) beside
+    # t >= 1203 and t >= 1230 (t = -300 u1 - 300 u2 + 200 u3, row 2 a tenth of row 0) under
+    # k = (-2e8, 0, -3e8): the compiled link's relaxed optimum held row 2 only to 1e-9 of its
+    # terms (12 at 1.2e10) and missed it by 2.7, 3e-3 above the least violation 9: INFEASIBLE
+    # with an input that is not least-violating. Its relaxed rows must hold to rounding now
+    "void-row-beside-parallel-rows-under-a-3e8-nominal": (
+        make_case(
+            [[-300.0, -300.0, 200.0], [0.0, 0.0, 0.0], [-30.0, -30.0, 20.0]],
+            [-1203.0, -3.0, -123.0],
+            [-2e8, 0.0, -3e8],
+        ),
+        9.0,
+        None,
+    ),
 }
 
 

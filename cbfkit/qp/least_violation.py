@@ -39,6 +39,7 @@ import numpy as np
 from .. import _jitcache
 from . import kernels
 from .backends.goldfarb_idnani import gi_solve
+from .verify import ROUND_RTOL
 
 __all__ = ["FEAS_RTOL", "LSQ_RTOL", "LV_RTOL", "infeasible_step", "scratch"]
 
@@ -542,6 +543,11 @@ def infeasible_step(
         c2[i] = c[i] + viol[i]
     count = kernels.certify_into(k, A, c2, v0, kc, dims, v, act, cfs, cins)
     if count >= 0:
+        # least-violating only if its relaxed rows hold to rounding: FEAS_RTOL of the terms
+        # at a far input is no test (at u ~ 3e8 it is 12 in terms of 1.2e10, and a relaxed row
+        # missed by 2.7 made the answer 3e-3 above the least violation)
+        if not kernels.rows_hold(A, np.empty((nr, 0)), c2, v, ROUND_RTOL):
+            return NOT_CERTIFIED
         return count
     # a degenerate relaxed optimum (more relaxed rows than inputs: the polish cannot pick their
     # multipliers): the priced QP's own row multipliers y1 are the relaxed QP's at x1, and its
@@ -565,7 +571,7 @@ def infeasible_step(
         for j in range(m):
             r += A[i, j] * v0[j]
             sc += abs(A[i, j] * v0[j])
-        if r < -FEAS_RTOL * sc:
+        if r < -ROUND_RTOL * sc:
             return NOT_CERTIFIED
     count = 0
     for i in range(nr):
@@ -583,9 +589,11 @@ def infeasible_step(
 
 
 def _sources() -> list[str]:
+    from . import verify
     from .backends import goldfarb_idnani as gi
 
-    return [__file__, kernels.__file__, gi.__file__]
+    # verify: ROUND_RTOL is frozen into the compiled code
+    return [__file__, kernels.__file__, gi.__file__, verify.__file__]
 
 
 _jitcache.guard([infeasible_step, _exact_violations], _sources())
