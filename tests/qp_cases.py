@@ -659,8 +659,9 @@ def problems(case: Case, res, ref: Reference | None = None) -> list[str]:
     ``k`` that satisfies every row; NOMINAL/FILTERED/RELAXED inputs satisfy every hard row in its
     own units (soft rows up to their reported slack) and equal the exact optimum to 1e-6 (plus
     8 ulps of |k|, see U_RTOL) or are backward optimal (:func:`backward_optimal`: the float
-    data do not fix the optimum); a feasible QP is never INFEASIBLE or FAILED; an INFEASIBLE
-    answer is least-violating and says why.
+    data do not fix the optimum); an infeasible QP gets no such status unless its answer is
+    backward optimal (infeasible only by 32 ulps of the terms there); a feasible QP is never
+    INFEASIBLE or FAILED; an INFEASIBLE answer is least-violating and says why.
     """
     ref = reference(case) if ref is None else ref
     out: list[str] = []
@@ -682,7 +683,10 @@ def problems(case: Case, res, ref: Reference | None = None) -> list[str]:
                 f"{tag}: UNSAFE, row {i} violated by {ex[i]:.3g} of its own scale "
                 f"(A_i u + c_i = {float(case.A[i] @ u + case.c[i]):.6g})"
             )
-        if not ref.feasible and not _marginal(case, ref):
+        # an infeasible QP whose contradiction is within 32 ulps of the terms at u (rows s <= -2/3
+        # and s >= -2/3 + 1.4e-6 at u ~ 2.5e8 along their null space, the nominal's
+        # projection): the answer is the exact optimum of the data perturbed by 32 ulps
+        if not ref.feasible and not _marginal(case, ref) and not backward_optimal(case, u, sigma):
             out.append(f"{tag}: the QP is infeasible (least violation {ref.violation:.3g})")
     if st is Status.NOMINAL and not np.array_equal(u, case.k):
         out.append(f"{tag}: NOMINAL but u != k = {case.k.tolist()}")

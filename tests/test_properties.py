@@ -946,6 +946,38 @@ ULP_FEASIBLE = {
 }
 
 
+def _rows_contradicting_by_4e_6(k: float) -> Case:
+    """s = u1 + u2 <= -2/3 (twice) and >= -2/3 (three ways, one of them 1.4e-6 higher)."""
+    return make_case(
+        [[-3.0, -3.0], [3.0, 3.0], [3.0, 3.0], [-3.0, -3.0]],
+        [-2.0, 2.0, 1.9999957573593128, -2.0],
+        [k, k],
+        P=np.diag([10.0, 100.0]),
+    )
+
+
+def test_qp_infeasible_only_by_ulps_at_its_far_optimum_may_be_filtered():
+    """Long profile, every backend: the rows contradict by 4.2e-6, but from k = -3e8 the
+    nominal's projection onto s = -2/3 is u ~ (2.5e8, -2.5e8), along the rows' null space,
+    where 4.2e-6 is 3e-15 of the terms (14 ulps): FILTERED there is the exact optimum of the
+    data perturbed by 32 ulps, so problems() accepts it (INFEASIBLE too). From k = -3 the
+    same rows are infeasible beyond any rounding, and the projection is refused."""
+    far = _rows_contradicting_by_4e_6(-3e8)
+    ref = reference(far)
+    assert not ref.feasible
+    t = (-2.0 / 3.0 + 6e8) / 0.11  # u = k + t P^-1 (1, 1) on s = -2/3
+    u_far = np.array([-3e8 + 0.1 * t, -3e8 + 0.01 * t])
+    assert backward_optimal(far, u_far)
+    found = _fresh_problems(far, ref)
+    assert not found, "\n".join(found)
+    near = _rows_contradicting_by_4e_6(-3.0)
+    t = (-2.0 / 3.0 + 6.0) / 0.11
+    u_near = np.array([-3.0 + 0.1 * t, -3.0 + 0.01 * t])
+    assert not backward_optimal(near, u_near)
+    row = _Row(u_near, cbfkit.Status.FILTERED, np.zeros(4))
+    assert any("the QP is infeasible" in p for p in problems(near, row, reference(near)))
+
+
 @pytest.mark.parametrize("name", sorted(ULP_FEASIBLE))
 def test_qp_feasible_only_through_an_ulp_may_be_infeasible(name):
     """The exact reference finds the far point; the criterion accepts INFEASIBLE because the
