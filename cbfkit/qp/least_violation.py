@@ -542,11 +542,12 @@ def infeasible_step(
     for i in range(nr):
         c2[i] = c[i] + viol[i]
     count = kernels.certify_into(k, A, c2, v0, kc, dims, v, act, cfs, cins)
+    no_aux = np.empty((nr, 0))
     if count >= 0:
         # least-violating only if its relaxed rows hold to rounding: FEAS_RTOL of the terms
         # at a far input is no test (at u ~ 3e8 it is 12 in terms of 1.2e10, and a relaxed row
         # missed by 2.7 made the answer 3e-3 above the least violation)
-        if not kernels.rows_hold(A, np.empty((nr, 0)), c2, v, ROUND_RTOL):
+        if not kernels.rows_hold(A, no_aux, c2, v, ROUND_RTOL):
             return NOT_CERTIFIED
         return count
     # a degenerate relaxed optimum (more relaxed rows than inputs: the polish cannot pick their
@@ -565,14 +566,8 @@ def infeasible_step(
             size += abs(G[i, j]) * y1[i]
         if _off_kkt(g, LSQ_RTOL * size, x1[j] <= lb[j], x1[j] >= ub[j]):
             return NOT_CERTIFIED
-    for i in range(nr):  # the relaxed rows hold at v0, in the rows' units
-        r = c2[i]
-        sc = abs(c2[i])
-        for j in range(m):
-            r += A[i, j] * v0[j]
-            sc += abs(A[i, j] * v0[j])
-        if r < -ROUND_RTOL * sc:
-            return NOT_CERTIFIED
+    if not kernels.rows_hold(A, no_aux, c2, v0, ROUND_RTOL):  # the relaxed rows, at v0
+        return NOT_CERTIFIED
     count = 0
     for i in range(nr):
         if y1[i] > 0.0:

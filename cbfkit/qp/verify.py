@@ -88,7 +88,7 @@ ACTIVE_RTOL = 1e-6
 #: rows s <= -1.001 and s >= -1 under a nominal of 8e10 came back FILTERED on every backend:
 #: at u ~ 7e9 the 0.003 contradiction is 5e-14 of the terms, and 30 times their rounding.)
 ROUND_RTOL = 32 * 2.220446049250313e-16
-_EPS = 2.220446049250313e-16
+_EPS = ROUND_RTOL / 32  # float64's machine epsilon
 
 
 def row_scale(M: np.ndarray, c: np.ndarray, v: np.ndarray) -> np.ndarray:
